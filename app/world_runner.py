@@ -1,0 +1,461 @@
+"""The shared world: one `sim.World` stepped in its own thread at a fixed rate, the policy in the loop.
+
+Every browser, the JSON API and the recorder talk to one `WorldRunner`. Its commands (goals, wind, task,
+policy, pause, step, reset, speed) are thread-safe and validate their input: bad input raises ValueError with
+a message and leaves the running world untouched. Readers get immutable `Snapshot`s. The app holds no physics:
+stepping is `sim.World.step`, control is the policy's forward pass.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import math
+import threading
+import time
+from collections.abc import Callable
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+
+import sim
+
+TASKS = ("keep", "move", "two_objects")
+SPHERES_PER_TASK = {"keep": 1, "move": 1, "two_objects": 2}
+DEFAULT_POLICY = {"keep": "move", "move": "move", "two_objects": "two_objects"}
+# Where a user may put a goal (the region the policies are trained on); the scene's gizmos clamp to it.
+GOAL_LOW = np.array([15.0, 15.0, 15.0])
+GOAL_HIGH = np.array([85.0, 85.0, 50.0])
+# The paper's two-object task: push sphere 1 out on the left, sphere 2 out on the right.
+TWO_OBJECT_GOALS = np.array([[-10.0, 50.0, 20.0], [110.0, 50.0, 20.0]])
+HISTORY_STEPS = 300  # trail length and plot window [steps]: 10 s at the default 30 steps/s
+MAX_STEPS_PER_SECOND = 240.0
+
+
+class Policy(Protocol):
+    """The controller API of models/ (see models.RecurrentConvController)."""
+
+    def initial_hidden(self, batch_size: int) -> torch.Tensor: ...
+
+    def __call__(self, positions, velocities, goals, hidden) -> tuple[torch.Tensor, torch.Tensor]: ...
+
+
+PolicyLoader = Callable[[str], Policy]
+
+
+class PolicyNotFoundError(ValueError):
+    """The requested pretrained policy is not shipped (yet)."""
+
+
+def available_policies() -> list[str]:
+    """Names of the pretrained policies under models/pretrained/."""
+    from models import pretrained
+
+    return pretrained.available()
+
+
+def load_pretrained_policy(name: str, device: str = "cpu") -> Policy:
+    """A shipped policy by name only (never a path from a request); a clear error when it is missing."""
+    import models
+    from models import pretrained
+
+    names = pretrained.available()
+    if name not in names:
+        raise PolicyNotFoundError(
+            f"no pretrained policy '{name}' in {pretrained.PRETRAINED_DIR} (available: {names or 'none'}); "
+            f"train one with `fluid-streams train --task {name}` or pick an available one"
+        )
+    return models.load_pretrained(name, device=device)
+
+
+@dataclasses.dataclass(frozen=True)
+class Snapshot:
+    """One consistent instant of the shared world, as numpy copies (K spheres, G x G emitters)."""
+
+    step: int  # steps since the last reset
+    task: str
+    policy: str
+    positions: np.ndarray  # [K, 3] sphere centres [units]
+    velocities: np.ndarray  # [K, 3] [units / time]
+    goals: np.ndarray  # [K, 3] [units]
+    wind: np.ndarray  # [2] side wind (x, y) [units / time]
+    outputs: np.ndarray  # [G, G] emitter outputs applied in the last step, in [0, 1]
+    paused: bool
+    target_steps_per_second: float
+    steps_per_second: float  # measured over the last ~2 s of wall time (0 while paused)
+    ms_per_step: float  # mean compute time of policy + sim step over the last steps [ms]
+    error: str | None  # why the world stopped itself (e.g. the sim rejected an output), else None
+    generation: int  # bumped by reset / task / policy changes, so views know to rebuild
+    sim_state: Any = dataclasses.field(repr=False)  # the sim.SimState (fields like smoke, for the slices)
+
+    @property
+    def num_spheres(self) -> int:
+        return self.positions.shape[0]
+
+    @property
+    def distances(self) -> np.ndarray:
+        """[K] distance of each sphere to its goal [units]."""
+        return np.linalg.norm(self.positions - self.goals, axis=-1)
+
+
+@dataclasses.dataclass(frozen=True)
+class History:
+    """The last HISTORY_STEPS steps (T of them): for trails and plots."""
+
+    steps: np.ndarray  # [T] step numbers
+    positions: np.ndarray  # [T, K, 3]
+    distances: np.ndarray  # [T, K] distance to goal [units]
+    mean_output: np.ndarray  # [T] mean emitter output
+    max_output: np.ndarray  # [T] max emitter output
+
+
+def validate_goals(goals, num_spheres: int) -> np.ndarray:
+    """[K, 3] float array inside the goal region, or ValueError saying what is wrong."""
+    array = np.asarray(goals, dtype=np.float64)
+    if array.shape != (num_spheres, 3):
+        raise ValueError(f"goals must be {num_spheres} point(s) [x, y, z], got shape {list(array.shape)}")
+    if not np.isfinite(array).all():
+        raise ValueError("goals must be finite numbers (got NaN or infinity)")
+    outside = (array < GOAL_LOW) | (array > GOAL_HIGH)
+    if outside.any():
+        raise ValueError(
+            f"goals must lie in x, y in [{GOAL_LOW[0]:g}, {GOAL_HIGH[0]:g}] and z in "
+            f"[{GOAL_LOW[2]:g}, {GOAL_HIGH[2]:g}], got {array.tolist()}"
+        )
+    return array
+
+
+def clamp_goal(goal) -> np.ndarray:
+    """The nearest point of the goal region (for dragged gizmos); NaN maps to the region's centre."""
+    array = np.nan_to_num(np.asarray(goal, dtype=np.float64), nan=50.0)
+    return np.clip(array, GOAL_LOW, GOAL_HIGH)
+
+
+class WorldRunner:
+    """The world in its own thread at `target_steps_per_second`, or stepped by hand with `step_once()`."""
+
+    def __init__(
+        self,
+        cfg: sim.SimConfig,
+        task: str = "move",
+        policy: str | None = None,
+        load_policy: PolicyLoader | None = None,
+        steps_per_second: float = 30.0,
+        device: str = "cpu",
+        seed: int = 0,
+    ):
+        self.cfg = cfg
+        self.device = device
+        self._load_policy = load_policy or (lambda name: load_pretrained_policy(name, device=device))
+        self._rng = np.random.default_rng(seed)
+        self._lock = threading.RLock()
+        self._wake = threading.Condition(self._lock)
+        self._listeners: list[Callable[[Snapshot], None]] = []
+        self._thread: threading.Thread | None = None
+        self._stop = False
+        self._paused = False
+        self._pending_steps = 0
+        self._error: str | None = None
+        self._generation = 0
+        self._wind = np.zeros(2)
+        self._target_rate = self._validate_rate(steps_per_second)
+        self._step_times: collections.deque[float] = collections.deque(maxlen=120)
+        self._compute_ms: collections.deque[float] = collections.deque(maxlen=30)
+        self._history: collections.deque[tuple] = collections.deque(maxlen=HISTORY_STEPS)
+        self._task = self._validate_task(task)
+        policy_name = policy or DEFAULT_POLICY[task]
+        self._policy_name = policy_name
+        self._policy = self._checked_policy(self._load_policy(policy_name), policy_name, self._task)
+        self._reset_locked()
+
+    # ------------------------------------------------------------------ reading
+    @property
+    def task(self) -> str:
+        return self._task
+
+    @property
+    def policy_name(self) -> str:
+        return self._policy_name
+
+    def snapshot(self) -> Snapshot:
+        with self._lock:
+            return self._snapshot_locked()
+
+    def history(self) -> History:
+        with self._lock:
+            rows = list(self._history)
+        k = SPHERES_PER_TASK[self._task]
+        if not rows:
+            empty = np.zeros(0)
+            return History(empty, np.zeros((0, k, 3)), np.zeros((0, k)), empty, empty)
+        # A task change clears the history, but a row of another K must never reach a view.
+        rows = [r for r in rows if r[1].shape[0] == rows[-1][1].shape[0]]
+        return History(
+            steps=np.array([r[0] for r in rows]),
+            positions=np.stack([r[1] for r in rows]),
+            distances=np.stack([r[2] for r in rows]),
+            mean_output=np.array([r[3] for r in rows]),
+            max_output=np.array([r[4] for r in rows]),
+        )
+
+    def add_listener(self, listener: Callable[[Snapshot], None]) -> None:
+        """Call `listener(snapshot)` after every step, in the stepping thread (keep it cheap)."""
+        with self._lock:
+            self._listeners.append(listener)
+
+    def remove_listener(self, listener: Callable[[Snapshot], None]) -> None:
+        with self._lock:
+            if listener in self._listeners:
+                self._listeners.remove(listener)
+
+    # ------------------------------------------------------------------ commands
+    def set_goals(self, goals) -> None:
+        with self._lock:
+            array = validate_goals(goals, SPHERES_PER_TASK[self._task])
+            self._goals = torch.as_tensor(array[None], dtype=torch.float32, device=self.device)
+
+    def set_goal(self, index: int, goal) -> None:
+        """Move one sphere's goal (what a dragged gizmo does)."""
+        with self._lock:
+            goals = self._goals[0].cpu().numpy().astype(np.float64)
+            if not 0 <= index < goals.shape[0]:
+                raise ValueError(f"sphere index must be in [0, {goals.shape[0] - 1}], got {index}")
+            goals[index] = goal
+            self.set_goals(goals)
+
+    def random_goals(self) -> np.ndarray:
+        with self._lock:
+            goals = self._rng.uniform(GOAL_LOW, GOAL_HIGH, size=(SPHERES_PER_TASK[self._task], 3))
+            self.set_goals(goals)
+            return goals
+
+    def set_wind(self, wind) -> None:
+        """Side wind (x, y) [units / time], magnitude at most cfg.max_wind_speed."""
+        array = np.asarray(wind, dtype=np.float64)
+        if array.shape != (2,):
+            raise ValueError(f"wind must be [x, y], got shape {list(array.shape)}")
+        if not np.isfinite(array).all():
+            raise ValueError("wind must be finite numbers (got NaN or infinity)")
+        speed = float(np.linalg.norm(array))
+        if speed > self.cfg.max_wind_speed * (1 + 1e-9):
+            raise ValueError(
+                f"wind speed {speed:.4g} exceeds the maximum {self.cfg.max_wind_speed:g} "
+                f"(20% of the max emitter speed {self.cfg.max_emitter_speed:g})"
+            )
+        with self._lock:
+            self._wind = array
+            wind_tensor = torch.as_tensor(array[None], dtype=self._state.wind.dtype, device=self.device)
+            self._state = dataclasses.replace(self._state, wind=wind_tensor)
+
+    def set_task(self, task: str) -> None:
+        """Switch task and reset; picks the task's default policy when the current one cannot drive it."""
+        task = self._validate_task(task)
+        with self._lock:
+            if self._policy_controls(self._policy) not in (None, SPHERES_PER_TASK[task]):
+                name = DEFAULT_POLICY[task]
+                policy = self._checked_policy(self._load_policy(name), name, task)
+                self._policy, self._policy_name = policy, name
+            self._task = task
+            self._reset_locked()
+
+    def set_policy(self, name: str) -> None:
+        policy = self._load_policy(name)  # outside the lock: reading weights must not stall the world
+        with self._lock:
+            self._policy = self._checked_policy(policy, name, self._task)
+            self._policy_name = name
+            self._hidden = self._policy.initial_hidden(1)
+            self._generation += 1
+
+    def pause(self, paused: bool = True) -> None:
+        with self._lock:
+            self._paused = bool(paused)
+            self._pending_steps = 0
+            if not paused:
+                self._error = None
+            self._wake.notify_all()
+
+    def request_steps(self, count: int = 1) -> None:
+        """Advance `count` steps while paused (the GUI's single step)."""
+        if not 1 <= int(count) <= 1000:
+            raise ValueError(f"step count must be in [1, 1000], got {count}")
+        with self._lock:
+            if not self._paused:
+                raise ValueError("the world is running; pause it before stepping by hand")
+            self._pending_steps += int(count)
+            self._wake.notify_all()
+
+    def reset(self, seed: int | None = None) -> None:
+        with self._lock:
+            if seed is not None:
+                self._rng = np.random.default_rng(seed)
+            self._reset_locked()
+
+    def set_speed(self, steps_per_second: float) -> None:
+        rate = self._validate_rate(steps_per_second)
+        with self._lock:
+            self._target_rate = rate
+            self._wake.notify_all()
+
+    # ------------------------------------------------------------------ stepping
+    def step_once(self) -> Snapshot:
+        """Policy + one sim step, synchronously (headless recording, tests); returns the new snapshot."""
+        with self._lock:
+            start = time.perf_counter()
+            with torch.no_grad():
+                state = self._state
+                outputs, self._hidden = self._policy(
+                    state.positions, state.velocities, self._goals, self._hidden
+                )
+                self._state = self._world.step(state, outputs.to(state.positions.dtype))
+            now = time.perf_counter()
+            self._compute_ms.append(1000.0 * (now - start))
+            self._step_times.append(now)
+            snapshot = self._snapshot_locked()
+            self._history.append(
+                (
+                    snapshot.step,
+                    snapshot.positions,
+                    snapshot.distances,
+                    float(snapshot.outputs.mean()),
+                    float(snapshot.outputs.max()),
+                )
+            )
+            listeners = list(self._listeners)
+        for listener in listeners:
+            listener(snapshot)
+        return snapshot
+
+    def start(self) -> None:
+        if self._thread is not None:
+            raise RuntimeError("the world is already running")
+        self._stop = False
+        self._thread = threading.Thread(target=self._run, name="world-runner", daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout: float = 5.0) -> None:
+        with self._lock:
+            self._stop = True
+            self._wake.notify_all()
+        if self._thread is not None:
+            self._thread.join(timeout)
+            self._thread = None
+
+    def _run(self) -> None:
+        next_time = time.perf_counter()
+        while True:
+            with self._lock:
+                while not self._stop and self._paused and self._pending_steps == 0:
+                    self._wake.wait()
+                if self._stop:
+                    return
+                if self._paused:
+                    self._pending_steps -= 1
+                period = 1.0 / self._target_rate
+            try:
+                self.step_once()
+            except (ValueError, RuntimeError) as err:
+                # The sim rejected a step (say a NaN output): stop stepping, keep serving, say why.
+                with self._lock:
+                    self._error = f"stepping stopped: {err}"
+                    self._paused = True
+                continue
+            if self._paused:
+                next_time = time.perf_counter()
+                continue
+            next_time += period
+            delay = next_time - time.perf_counter()
+            if delay > 0:
+                with self._lock:
+                    # Wakes early on speed / pause / stop commands; reschedules from now after a speed change.
+                    self._wake.wait(delay)
+            elif delay < -period:
+                next_time = time.perf_counter()  # fell behind: no burst of catch-up steps
+
+    # ------------------------------------------------------------------ internals
+    @staticmethod
+    def _validate_task(task: str) -> str:
+        if task not in TASKS:
+            raise ValueError(f"unknown task '{task}'; tasks: {list(TASKS)}")
+        return task
+
+    @staticmethod
+    def _validate_rate(rate: float) -> float:
+        rate = float(rate)
+        if not (math.isfinite(rate) and 0.5 <= rate <= MAX_STEPS_PER_SECOND):
+            raise ValueError(f"steps per second must be in [0.5, {MAX_STEPS_PER_SECOND:g}], got {rate}")
+        return rate
+
+    @staticmethod
+    def _policy_controls(policy: Policy) -> int | None:
+        config = getattr(policy, "config", None)
+        return getattr(config, "num_spheres", None)
+
+    def _checked_policy(self, policy: Policy, name: str, task: str) -> Policy:
+        controls = self._policy_controls(policy)
+        if controls is not None and controls != SPHERES_PER_TASK[task]:
+            raise ValueError(
+                f"policy '{name}' controls {controls} sphere(s) but task '{task}' has "
+                f"{SPHERES_PER_TASK[task]}"
+            )
+        return policy
+
+    def _start_positions(self, task: str, goals: np.ndarray) -> np.ndarray:
+        r = self.cfg.sphere_radius
+        if task == "keep":
+            return goals.copy()
+        count = SPHERES_PER_TASK[task]
+        for _ in range(1000):
+            xy = self._rng.uniform(GOAL_LOW[:2], GOAL_HIGH[:2], size=(count, 2))
+            if count == 1 or np.linalg.norm(xy[0] - xy[1]) > 2 * r + 1:
+                break
+        return np.concatenate([xy, np.full((count, 1), r)], axis=1)  # resting on the table
+
+    def _reset_locked(self) -> None:
+        task = self._task
+        count = SPHERES_PER_TASK[task]
+        if task == "two_objects":
+            goals = TWO_OBJECT_GOALS.copy()
+        else:
+            goals = self._rng.uniform(GOAL_LOW, GOAL_HIGH, size=(count, 3))
+        positions = self._start_positions(task, goals)
+        as_tensor = lambda a: torch.as_tensor(a[None], dtype=torch.float32, device=self.device)  # noqa: E731
+        if getattr(self, "_world", None) is None or self._world.num_spheres != count:
+            self._world = sim.World(self.cfg, batch_size=1, num_spheres=count, device=self.device)
+        self._goals = as_tensor(goals)
+        self._state = self._world.reset(
+            positions=as_tensor(positions),
+            velocities=as_tensor(np.zeros_like(goals)),
+            wind=as_tensor(self._wind),
+        )
+        self._hidden = self._policy.initial_hidden(1)
+        self._history.clear()
+        self._step_times.clear()
+        self._error = None
+        self._generation += 1
+
+    def _measured_rate(self) -> float:
+        times = [t for t in self._step_times if t > time.perf_counter() - 2.0]
+        if len(times) < 2:
+            return 0.0
+        return (len(times) - 1) / (times[-1] - times[0])
+
+    def _snapshot_locked(self) -> Snapshot:
+        state = self._state
+        return Snapshot(
+            step=int(state.step),
+            task=self._task,
+            policy=self._policy_name,
+            positions=state.positions[0].detach().cpu().numpy().astype(np.float64),
+            velocities=state.velocities[0].detach().cpu().numpy().astype(np.float64),
+            goals=self._goals[0].cpu().numpy().astype(np.float64),
+            wind=self._wind.copy(),
+            outputs=state.emitter_outputs[0].detach().cpu().numpy().astype(np.float64),
+            paused=self._paused,
+            target_steps_per_second=self._target_rate,
+            steps_per_second=0.0 if self._paused else self._measured_rate(),
+            ms_per_step=float(np.mean(self._compute_ms)) if self._compute_ms else 0.0,
+            error=self._error,
+            generation=self._generation,
+            sim_state=state,
+        )

@@ -1,0 +1,123 @@
+"""The recurrent convolutional controller (paper, "Neural Network Controller Design").
+
+One call is one control step: the spheres' state and goals become 7 maps per sphere on the 8x8 emitter grid
+(models.features), concatenated with the hidden state; a stem convolution and `depth` normalised residual conv
+blocks process them; two 1x1 heads give the 64 emitter outputs (sigmoid, in [0, 1]) and the hidden-state
+update (scaled residual). The controller sees only the spheres' state, never the fluid, so one trained at
+one grid resolution can drive a simulation at another.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import torch
+from torch import nn
+
+from models.features import MAPS_PER_SPHERE, FeatureScales, observation_maps
+
+
+@dataclasses.dataclass(frozen=True)
+class ControllerConfig:
+    """Architecture; stored as JSON beside a pretrained policy's weights."""
+
+    num_spheres: int = 1  # K, spheres the policy controls; its input has 7K observation channels
+    feature_channels: int = 32  # M_theta, channels of every conv layer
+    hidden_channels: int = 16  # M_h, channels of the recurrent hidden state (one vector per emitter tile)
+    depth: int = 3  # residual conv blocks after the stem; stem + 3 blocks see +-4 tiles, past a sphere's footprint
+    dropout: float = 0.1  # dropout on the hidden state in training, for generalisation to longer episodes
+    residual_scale: float = 0.1  # step size of the hidden update h <- h + s * (tanh(head) - h)
+    norm_groups: int = 4  # GroupNorm groups (per-sample normalisation; training batches are small)
+    scales: FeatureScales = dataclasses.field(default_factory=FeatureScales)  # observation geometry/scales
+
+    def __post_init__(self) -> None:
+        checks = [
+            (self.num_spheres >= 1, "num_spheres must be >= 1"),
+            (self.feature_channels >= 1, "feature_channels must be >= 1"),
+            (self.hidden_channels >= 1, "hidden_channels must be >= 1"),
+            (self.depth >= 0, "depth must be >= 0"),
+            (0.0 <= self.dropout < 1.0, "dropout must be in [0, 1)"),
+            (0.0 < self.residual_scale <= 1.0, "residual_scale must be in (0, 1]"),
+            (self.norm_groups >= 1 and self.feature_channels % self.norm_groups == 0,
+             "feature_channels must be a multiple of norm_groups"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise ValueError(f"ControllerConfig: {message} (got {self})")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> ControllerConfig:
+        data = dict(data)
+        scales = FeatureScales(**data.pop("scales", {}))
+        return cls(**data, scales=scales)
+
+
+class ConvBlock(nn.Module):
+    """Pre-norm residual block: x + conv3x3(relu(norm(x)))."""
+
+    def __init__(self, channels: int, groups: int):
+        super().__init__()
+        self.norm = nn.GroupNorm(groups, channels)
+        self.conv = nn.Conv2d(channels, channels, kernel_size=3, padding=1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.conv(torch.relu(self.norm(x)))
+
+
+class RecurrentConvController(nn.Module):
+    """policy(positions, velocities, goals, h) -> (outputs, h): one control step."""
+
+    def __init__(self, config: ControllerConfig):
+        super().__init__()
+        self.config = config
+        c = config
+        in_channels = MAPS_PER_SPHERE * c.num_spheres + c.hidden_channels
+        # The observation maps and the hidden state differ in scale; normalising their concatenation first
+        # is where the all-equal initial hidden state (1/sqrt(M_h), not 0) matters.
+        self.input_norm = nn.GroupNorm(1, in_channels)
+        self.stem = nn.Conv2d(in_channels, c.feature_channels, kernel_size=3, padding=1)
+        self.blocks = nn.ModuleList(ConvBlock(c.feature_channels, c.norm_groups) for _ in range(c.depth))
+        self.out_norm = nn.GroupNorm(c.norm_groups, c.feature_channels)
+        self.emitter_head = nn.Conv2d(c.feature_channels, 1, kernel_size=1)
+        self.hidden_head = nn.Conv2d(c.feature_channels, c.hidden_channels, kernel_size=1)
+        self.hidden_dropout = nn.Dropout(c.dropout)
+
+    def initial_hidden(self, batch_size: int, device=None, dtype=None) -> torch.Tensor:
+        """h_0: [batch_size, M_h, G, G], every element 1/sqrt(M_h)."""
+        param = self.stem.weight
+        g = self.config.scales.grid
+        shape = (batch_size, self.config.hidden_channels, g, g)
+        return torch.full(shape, 1.0 / math.sqrt(self.config.hidden_channels),
+                          device=device or param.device, dtype=dtype or param.dtype)
+
+    def forward(
+        self, positions: torch.Tensor, velocities: torch.Tensor, goals: torch.Tensor, h: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """positions, velocities, goals: [B, K, 3]; h: [B, M_h, G, G].
+
+        Returns outputs [B, G, G] in [0, 1] (emitter (i, j), i along x) and the next hidden state.
+        """
+        c = self.config
+        if positions.dim() != 3 or positions.shape[1] != c.num_spheres:
+            raise ValueError(f"this policy controls {c.num_spheres} sphere(s): positions must be "
+                             f"[B, {c.num_spheres}, 3], got {list(positions.shape)}")
+        g = c.scales.grid
+        if h.shape != (positions.shape[0], c.hidden_channels, g, g):
+            raise ValueError(f"hidden state must be [{positions.shape[0]}, {c.hidden_channels}, {g}, {g}] "
+                             f"(policy.initial_hidden(batch_size)), got {list(h.shape)}")
+        param = self.stem.weight
+        maps = observation_maps(*(t.to(param.device, param.dtype) for t in (positions, velocities, goals)),
+                                c.scales)  # [B, 7K, G, G]
+        x = torch.cat([maps, self.hidden_dropout(h)], dim=1)  # [B, 7K + M_h, G, G]
+        x = self.stem(self.input_norm(x))  # [B, M_theta, G, G]
+        for block in self.blocks:
+            x = block(x)
+        x = torch.relu(self.out_norm(x))
+        outputs = torch.sigmoid(self.emitter_head(x)).squeeze(1)  # [B, G, G]
+        # Scaled residual update towards a bounded target: |h| stays <= 1 however long the episode runs.
+        h = h + c.residual_scale * (torch.tanh(self.hidden_head(x)) - h)  # [B, M_h, G, G]
+        return outputs, h

@@ -1,0 +1,171 @@
+"""Evaluate a policy on one task: seeded, batched episodes without gradients, metrics and the paper's figures.
+
+    fluid-streams eval --task move            # 100 episodes, metrics at 600 and 1200 steps, at 32^3
+
+The 600-step metrics are taken from the first 600 steps of the 1200-step episodes: the policy (eval mode, no
+dropout) and the simulator are deterministic, so these are exactly the 600-step episodes.
+Writes results/<task>/metrics.json and PNG figures (trajectories in the xy plane with the goals as "+",
+deviation over time, histograms of the final distance and of the path excess).
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import time
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import torch  # noqa: E402
+import tyro  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+import sim  # noqa: E402
+from models import metrics  # noqa: E402
+from models.pretrained import load_pretrained  # noqa: E402
+from models.tasks import get_task, sample_episodes  # noqa: E402
+
+RESULTS_DIR = pathlib.Path(__file__).resolve().parent.parent / "results"
+
+
+@torch.no_grad()
+def rollout(policy, world: sim.World, episodes, steps: int, progress: bool = False):
+    """Run B episodes for `steps` steps. Returns positions [B, T+1, K, 3] and outputs [B, T, G, G]."""
+    dtype, device = world.dtype, world.device
+    goals = episodes.goals.to(device, dtype)
+    state = world.reset(positions=episodes.positions.to(device, dtype),
+                        velocities=episodes.velocities.to(device, dtype), wind=episodes.wind.to(device, dtype))
+    h = policy.initial_hidden(world.batch_size)
+    positions, outputs = [state.positions], []
+    for _ in tqdm(range(steps), disable=not progress, mininterval=5.0, leave=False):
+        u, h = policy(state.positions, state.velocities, goals, h)
+        state = world.step(state, u)
+        positions.append(state.positions)
+        outputs.append(u)
+    return torch.stack(positions, dim=1).cpu(), torch.stack(outputs, dim=1).cpu()
+
+
+def plot_figures(out_dir: pathlib.Path, positions, goals, kind: str, title: str, samples: int = 20):
+    """The paper's figures for one task; positions [B, T+1, K, 3], goals [B, K, 3]."""
+    colours = plt.cm.tab20(torch.linspace(0, 1, samples).numpy())
+    fig, ax = plt.subplots(figsize=(5, 5))
+    for b in range(min(samples, positions.shape[0])):
+        for k in range(positions.shape[2]):
+            style = "-" if k == 0 else "--"
+            ax.plot(positions[b, :, k, 0], positions[b, :, k, 1], style, color=colours[b], lw=1)
+            ax.plot(positions[b, 0, k, 0], positions[b, 0, k, 1], "o", color=colours[b], ms=3)
+            ax.plot(goals[b, k, 0], goals[b, k, 1], "+", color=colours[b] if kind != "two_objects" else "k",
+                    ms=12, mew=2)
+    low = min(0.0, float(goals[..., :2].min()) - 5)
+    high = max(100.0, float(goals[..., :2].max()) + 5)
+    ax.set(xlim=(low, high), ylim=(low, high), xlabel="x", ylabel="y", title=f"{title}: trajectories (xy)",
+           aspect="equal")
+    ax.axhline(0, color="0.7", lw=0.5), ax.axhline(100, color="0.7", lw=0.5)
+    ax.axvline(0, color="0.7", lw=0.5), ax.axvline(100, color="0.7", lw=0.5)
+    fig.tight_layout()
+    fig.savefig(out_dir / "trajectories.png", dpi=110)
+    plt.close(fig)
+
+    dist = metrics.distances(positions, goals)  # [B, T+1, K]
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for b in range(min(samples, positions.shape[0])):
+        for k in range(positions.shape[2]):
+            ax.plot(dist[b, :, k], color=colours[b], lw=1)
+    if kind == "keep":
+        ax.axhline(metrics.WITHIN, color="k", ls=":", lw=1)
+    ax.set(xlabel="step", ylabel="distance to goal", title=f"{title}: deviation over time")
+    fig.tight_layout()
+    fig.savefig(out_dir / "deviation.png", dpi=110)
+    plt.close(fig)
+
+    histograms = [("final_distance.png", metrics.final_distance(positions, goals).flatten(), "final distance")]
+    if kind != "keep":
+        excess = metrics.path_excess_percent(positions).flatten()
+        histograms.append(("path_excess.png", excess[torch.isfinite(excess)], "path excess [%]"))
+    for name, values, label in histograms:
+        fig, ax = plt.subplots(figsize=(5, 3.5))
+        ax.hist(values.numpy(), bins=20, color="tab:blue", edgecolor="white")
+        if values.numel():
+            ax.axvline(float(values.median()), color="k", ls="--", lw=1, label=f"median {values.median():.2f}")
+            ax.legend()
+        ax.set(xlabel=label, ylabel="episodes", title=f"{title}: {label}")
+        fig.tight_layout()
+        fig.savefig(out_dir / name, dpi=110)
+        plt.close(fig)
+
+
+def main(
+    task: str = "move",
+    episodes: int = 100,
+    steps: int = 600,
+    long_steps: int = 1200,
+    policy: str = "",
+    resolution: int = 32,
+    batch_size: int = 25,
+    seed: int = 7_777_777,
+    device: str = "cpu",
+    threads: int = 1,
+    out_dir: str = "",
+    progress: bool = True,
+) -> dict:
+    """Evaluate a policy on a task and write results/<task>/metrics.json and figures.
+
+    Args:
+        task: keep, keep_wind, move, move_wind, two_objects or energy.
+        episodes: number of seeded episodes.
+        steps: episode length of the main metrics (the paper's 600).
+        long_steps: also report metrics after this many steps (generalisation); 0 or <= steps: skip.
+        policy: pretrained policy name or directory; "" uses the task's (see models.tasks).
+        resolution: simulation grid (the paper's 32).
+        batch_size: episodes simulated together.
+        seed: seeds the episodes' initial conditions.
+        device: "cpu", "cuda", "cuda:N".
+        threads: torch CPU threads.
+        out_dir: output folder; "" -> results/<task>.
+        progress: show progress bars.
+    """
+    spec = get_task(task)
+    torch.set_num_threads(threads)
+    net = load_pretrained(policy or spec.policy, device=device)
+    if net.config.num_spheres != spec.eval.num_spheres:
+        raise ValueError(f"policy '{policy or spec.policy}' controls {net.config.num_spheres} sphere(s), task "
+                         f"'{task}' has {spec.eval.num_spheres}")
+    total = max(steps, long_steps)
+    generator = torch.Generator().manual_seed(seed)
+    cfg = sim.SimConfig(resolution=resolution, smoke=False)
+    drawn = sample_episodes(spec.eval, episodes, generator, cfg.sphere_radius, cfg.domain_size,
+                            cfg.max_emitter_speed)
+    began = time.monotonic()
+    positions, outputs = [], []
+    for start in tqdm(range(0, episodes, batch_size), disable=not progress, desc=f"eval {task}"):
+        chunk = type(drawn)(*(getattr(drawn, f)[start:start + batch_size]
+                              for f in ("positions", "velocities", "goals", "wind")))
+        world = sim.World(cfg, batch_size=chunk.positions.shape[0], num_spheres=spec.eval.num_spheres,
+                          device=device)
+        p, u = rollout(net, world, chunk, total, progress=progress)
+        positions.append(p)
+        outputs.append(u)
+    positions, outputs = torch.cat(positions).double(), torch.cat(outputs).double()
+    goals = drawn.goals
+
+    result = {
+        "task": task,
+        "policy": policy or spec.policy,
+        "resolution": resolution,
+        "seed": seed,
+        "wall_seconds": round(time.monotonic() - began, 1),
+        f"steps_{steps}": metrics.summarise(positions[:, : steps + 1], goals, outputs[:, :steps], spec.kind),
+    }
+    if long_steps > steps:
+        result[f"steps_{long_steps}"] = metrics.summarise(positions, goals, outputs, spec.kind)
+    out = pathlib.Path(out_dir) if out_dir else RESULTS_DIR / task
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "metrics.json").write_text(json.dumps(result, indent=2) + "\n")
+    plot_figures(out, positions[:, : steps + 1], goals, spec.kind, task)
+    return result
+
+
+if __name__ == "__main__":
+    tyro.cli(main)

@@ -1,0 +1,109 @@
+"""Observation maps: what the controller sees of each sphere, rendered onto the 8x8 emitter grid.
+
+Per sphere, seven maps (paper, "Neural Network Controller Design"):
+  0  soft footprint mask: the share of each emitter tile covered by the sphere's disc in the xy plane
+  1  mask * z                                    (height)
+  2  mask(xy + v_xy * horizon) - mask(xy)        (x and y velocity: the mask displaced by the velocity,
+                                                 minus the mask, as in the paper's figure)
+  3  mask * vz                                   (vertical velocity)
+  4  |goal_x - x_i|, 5  |goal_y - y_j|, 6  |goal_z - 0|   (goal distance fields, tile centres at z = 0)
+Each is scaled to order 1 by the constants in FeatureScales. Everything is differentiable with respect to
+the positions and velocities: the mask is an anti-aliased coverage, averaged over sub-samples of each tile.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+
+MAPS_PER_SPHERE = 7
+
+
+@dataclasses.dataclass(frozen=True)
+class FeatureScales:
+    """Static geometry and the scales that bring each map to order 1."""
+
+    domain_size: float = 100.0  # side of the table in domain units; the grid covers [0, domain_size]^2
+    grid: int = 8  # emitters per side; one map pixel per emitter tile
+    sphere_radius: float = 10.0  # radius of every sphere, domain units
+    subsamples: int = 8  # sub-samples per tile side for the anti-aliased footprint (8 -> 64 per tile)
+    length_scale: float = 50.0  # heights and goal distances are divided by this (domain units)
+    speed_scale: float = 0.5  # vertical speed divided by this (units / time) in map 3; spheres move at ~0.1-1
+    velocity_horizon: float = 10.0  # time over which the mask is displaced by the velocity in map 2 (20 steps)
+
+    @property
+    def tile(self) -> float:
+        return self.domain_size / self.grid
+
+
+def _sample_points(scales: FeatureScales, device, dtype) -> torch.Tensor:
+    """Sub-sample coordinates along one axis, [grid, subsamples], domain units (tile-major)."""
+    n = scales.grid * scales.subsamples
+    step = scales.domain_size / n
+    coords = (torch.arange(n, device=device, dtype=dtype) + 0.5) * step
+    return coords.view(scales.grid, scales.subsamples)
+
+
+def footprint_mask(centres_xy: torch.Tensor, scales: FeatureScales) -> torch.Tensor:
+    """Soft footprint of discs of radius `sphere_radius` on the tile grid.
+
+    centres_xy: [..., 2] disc centres (domain units). Returns [..., grid, grid] with the covered share of
+    each tile in [0, 1]; summed and multiplied by the tile area it gives the disc's area inside the table.
+    """
+    pts = _sample_points(scales, centres_xy.device, centres_xy.dtype)  # [G, S]
+    dx = pts.view(1, -1) - centres_xy[..., 0:1]  # [..., G*S]
+    dy = pts.view(1, -1) - centres_xy[..., 1:2]  # [..., G*S]
+    dist = torch.sqrt(dx.unsqueeze(-1) ** 2 + dy.unsqueeze(-2) ** 2 + 1e-9)  # [..., G*S (x), G*S (y)]
+    # Anti-aliased coverage: a linear ramp one sub-sample wide across the disc's edge keeps the mask
+    # continuous (and its gradient non-zero) as the disc moves by less than a sub-sample.
+    ramp = scales.domain_size / (scales.grid * scales.subsamples)
+    coverage = torch.clamp((scales.sphere_radius - dist) / ramp + 0.5, 0.0, 1.0)
+    g, s = scales.grid, scales.subsamples
+    coverage = coverage.reshape(*coverage.shape[:-2], g, s, g, s)
+    return coverage.mean(dim=(-3, -1))  # [..., G, G]
+
+
+def tile_centres(scales: FeatureScales, device, dtype) -> torch.Tensor:
+    """Centres of the emitter tiles along one axis, [grid], domain units."""
+    return (torch.arange(scales.grid, device=device, dtype=dtype) + 0.5) * scales.tile
+
+
+def observation_maps(
+    positions: torch.Tensor, velocities: torch.Tensor, goals: torch.Tensor, scales: FeatureScales
+) -> torch.Tensor:
+    """The controller's input.
+
+    positions, velocities, goals: [B, K, 3] (domain units, domain units / time). Returns [B, 7K, G, G],
+    sphere k's maps in channels 7k .. 7k+6, map pixel (i, j) on emitter tile (i, j) (i along x).
+    """
+    for name, t in (("positions", positions), ("velocities", velocities), ("goals", goals)):
+        if t.dim() != 3 or t.shape[-1] != 3:
+            raise ValueError(f"{name} must have shape [B, K, 3], got {list(t.shape)}")
+        if not torch.isfinite(t).all():
+            raise ValueError(f"{name} contains NaN or infinite values")
+    if positions.shape != velocities.shape or positions.shape != goals.shape:
+        raise ValueError(
+            f"positions {list(positions.shape)}, velocities {list(velocities.shape)} and goals "
+            f"{list(goals.shape)} must have the same shape [B, K, 3]"
+        )
+    batch, spheres, _ = positions.shape
+    xy = positions[..., :2]
+    ahead = xy + velocities[..., :2] * scales.velocity_horizon
+    # One rendering call for both masks (now and displaced by the velocity): [2, B, K, G, G].
+    masks = footprint_mask(torch.stack([xy, ahead]), scales)
+    mask = masks[0]
+    height = mask * (positions[..., 2, None, None] / scales.length_scale)
+    vel_xy = masks[1] - mask
+    vel_z = mask * (velocities[..., 2, None, None] / scales.speed_scale)
+
+    centres = tile_centres(scales, positions.device, positions.dtype)  # [G]
+    g = scales.grid
+    goal_x = (goals[..., 0, None] - centres).abs() / scales.length_scale  # [B, K, G] along i
+    goal_y = (goals[..., 1, None] - centres).abs() / scales.length_scale  # [B, K, G] along j
+    goal_x = goal_x[..., :, None].expand(batch, spheres, g, g)
+    goal_y = goal_y[..., None, :].expand(batch, spheres, g, g)
+    goal_z = (goals[..., 2, None, None].abs() / scales.length_scale).expand(batch, spheres, g, g)
+
+    maps = torch.stack([mask, height, vel_xy, vel_z, goal_x, goal_y, goal_z], dim=2)  # [B, K, 7, G, G]
+    return maps.reshape(batch, spheres * MAPS_PER_SPHERE, g, g)

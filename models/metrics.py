@@ -1,0 +1,86 @@
+"""Evaluation metrics on recorded trajectories (paper, "Evaluation"; issue 3's targets).
+
+Trajectories are tensors: positions [B, T+1, K, 3] (initial state then one row per step), goals [B, K, 3],
+emitter outputs [B, T, G, G]. Each metric is a function of those, so it can be checked on hand-made paths.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+WITHIN = 5.0  # domain units: the paper's tolerance
+LEFT_SIDE, RIGHT_SIDE = 15.0, 85.0  # two objects: sphere 1 must end at x <= 15, sphere 2 at x >= 85
+
+
+def distances(positions: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
+    """Euclidean distance to the goal at every recorded step: [B, T+1, K]."""
+    return (positions - goals[:, None]).norm(dim=-1)
+
+
+def final_distance(positions: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
+    """[B, K]: distance to the goal after the last step."""
+    return distances(positions, goals)[:, -1]
+
+
+def max_distance(positions: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
+    """[B, K]: the largest distance to the goal over the episode (keep: within 5 at every step)."""
+    return distances(positions, goals).amax(dim=1)
+
+
+def path_excess_percent(positions: torch.Tensor, min_straight: float = 1.0) -> torch.Tensor:
+    """[B, K]: 100 * (path length / straight-line distance from first to last point - 1).
+
+    NaN where the straight-line distance is below `min_straight` (the ratio is meaningless, e.g. keep).
+    """
+    length = (positions[:, 1:] - positions[:, :-1]).norm(dim=-1).sum(dim=1)  # [B, K]
+    straight = (positions[:, -1] - positions[:, 0]).norm(dim=-1)  # [B, K]
+    excess = 100.0 * (length / straight.clamp_min(1e-12) - 1.0)
+    return torch.where(straight >= min_straight, excess, torch.full_like(excess, math.nan))
+
+
+def emitted_volume(outputs: torch.Tensor) -> torch.Tensor:
+    """[B]: mean emitter output over the episode and the 64 emitters (1 = every emitter full on)."""
+    return outputs.flatten(1).mean(dim=1)
+
+
+def on_their_sides(positions: torch.Tensor) -> torch.Tensor:
+    """[B] bool: two objects, sphere 1 ends at x <= 15 and sphere 2 at x >= 85."""
+    final_x = positions[:, -1, :, 0]  # [B, K]
+    return (final_x[:, 0] <= LEFT_SIDE) & (final_x[:, 1] >= RIGHT_SIDE)
+
+
+def _stats(values: torch.Tensor) -> dict:
+    values = values[torch.isfinite(values)].double()
+    if values.numel() == 0:
+        return {"median": None, "mean": None, "p90": None, "count": 0}
+    return {
+        "median": values.median().item(),
+        "mean": values.mean().item(),
+        "p90": torch.quantile(values, 0.9).item(),
+        "count": values.numel(),
+    }
+
+
+def summarise(positions: torch.Tensor, goals: torch.Tensor, outputs: torch.Tensor, task_kind: str) -> dict:
+    """All metrics for one set of episodes, as JSON-ready numbers.
+
+    task_kind: "keep" (within 5 at every step; no path excess), "move" or "two_objects".
+    """
+    final = final_distance(positions, goals)  # [B, K]
+    summary = {
+        "episodes": positions.shape[0],
+        "steps": positions.shape[1] - 1,
+        "final_distance": _stats(final.flatten()),
+        "within_5_final": (final < WITHIN).all(dim=1).double().mean().item(),
+        "emitted_volume_mean": emitted_volume(outputs).mean().item(),
+    }
+    if task_kind == "keep":
+        summary["max_distance"] = _stats(max_distance(positions, goals).flatten())
+        summary["within_5_every_step"] = (max_distance(positions, goals) < WITHIN).all(dim=1).double().mean().item()
+    else:
+        summary["path_excess_percent"] = _stats(path_excess_percent(positions).flatten())
+    if task_kind == "two_objects":
+        summary["on_their_sides"] = on_their_sides(positions).double().mean().item()
+    return summary

@@ -1,0 +1,90 @@
+"""Saving and loading policies: models/pretrained/<name>/{model.safetensors, config.json}.
+
+The weights are safetensors (no code runs on load); config.json holds the ControllerConfig under "controller"
+and free-form facts about the training run under "training". Anything wrong with either file is a ValueError
+that names the file and says what is wrong.
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+from models.controller import ControllerConfig, RecurrentConvController
+
+PRETRAINED_DIR = pathlib.Path(__file__).resolve().parent / "pretrained"
+WEIGHTS_FILE = "model.safetensors"
+CONFIG_FILE = "config.json"
+
+
+def save_policy(policy: RecurrentConvController, directory: str | pathlib.Path, training: dict | None = None):
+    """Write the policy's weights and config into `directory` (created if missing), atomically per file."""
+    directory = pathlib.Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    tensors = {k: v.detach().to("cpu", torch.float32).contiguous() for k, v in policy.state_dict().items()}
+    tmp = directory / (WEIGHTS_FILE + ".tmp")
+    save_file(tensors, str(tmp))
+    tmp.replace(directory / WEIGHTS_FILE)
+    config = {"controller": policy.config.to_dict(), "training": training or {}}
+    tmp = directory / (CONFIG_FILE + ".tmp")
+    tmp.write_text(json.dumps(config, indent=2) + "\n")
+    tmp.replace(directory / CONFIG_FILE)
+
+
+def load_policy(directory: str | pathlib.Path, device="cpu") -> RecurrentConvController:
+    """Load a policy saved by save_policy, in eval mode. Raises ValueError naming the bad file."""
+    directory = pathlib.Path(directory)
+    config_path, weights_path = directory / CONFIG_FILE, directory / WEIGHTS_FILE
+    for path in (config_path, weights_path):
+        if not path.is_file():
+            raise ValueError(f"policy file {path} does not exist")
+    try:
+        data = json.loads(config_path.read_text())
+        config = ControllerConfig.from_dict(data["controller"])
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ValueError(f"{config_path} is not valid JSON: {err}") from err
+    except (KeyError, TypeError, ValueError) as err:
+        raise ValueError(f"{config_path} does not hold a valid controller config: {err!r}") from err
+    try:
+        tensors = load_file(str(weights_path))
+    except (SafetensorError, OSError, ValueError) as err:
+        raise ValueError(f"{weights_path} is not a readable safetensors file: {err}") from err
+
+    policy = RecurrentConvController(config)
+    expected = policy.state_dict()
+    missing = sorted(set(expected) - set(tensors))
+    unexpected = sorted(set(tensors) - set(expected))
+    if missing or unexpected:
+        raise ValueError(f"{weights_path} does not match the config in {config_path}: "
+                         f"missing tensors {missing}, unexpected tensors {unexpected}")
+    for key, value in expected.items():
+        if tensors[key].shape != value.shape:
+            raise ValueError(f"{weights_path} does not match the config in {config_path}: tensor '{key}' has "
+                             f"shape {list(tensors[key].shape)}, the config needs {list(value.shape)}")
+        if not torch.isfinite(tensors[key]).all():
+            raise ValueError(f"{weights_path}: tensor '{key}' contains NaN or infinite values")
+    policy.load_state_dict(tensors)
+    return policy.to(device).eval()
+
+
+def available() -> list[str]:
+    """Names of the policies shipped in models/pretrained/."""
+    if not PRETRAINED_DIR.is_dir():
+        return []
+    return sorted(p.name for p in PRETRAINED_DIR.iterdir() if (p / WEIGHTS_FILE).is_file())
+
+
+def load_pretrained(name: str, device="cpu") -> RecurrentConvController:
+    """A shipped policy by name ("move", "two_objects", "energy"), or a policy directory by path."""
+    path = pathlib.Path(name)
+    if not path.is_dir():
+        if "/" in name or name in ("", ".", ".."):
+            raise ValueError(f"no policy directory {name}")
+        path = PRETRAINED_DIR / name
+        if not path.is_dir():
+            raise ValueError(f"no pretrained policy '{name}'; available: {available()}")
+    return load_policy(path, device=device)

@@ -1,0 +1,139 @@
+"""The paper's control tasks as presets: how each draws its episodes, which policy serves it, its loss weight.
+
+Goals lie where a user can drag one in the playground: x, y in [15, 85], z in [15, 50]. Starts are on the
+table (resting, z = radius), at the goal, or in the air, at rest or moving. The wind is constant through an
+episode, unobserved, of random horizontal direction and magnitude up to a fraction of the max emitter speed.
+
+keep, keep_wind, move and move_wind are served by one policy ("move"), trained on the union of their
+scenarios; two_objects and energy have their own.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import torch
+
+GOAL_LOW = (15.0, 15.0, 15.0)  # goal box, domain units
+GOAL_HIGH = (85.0, 85.0, 50.0)
+TABLE_MARGIN = 10.0  # table starts keep the sphere's centre this far from the table's edges
+MAX_START_SPEED = 1.0  # moving starts: each velocity component uniform in +-this (units / time)
+AIR_HEIGHT = (15.0, 60.0)  # in-the-air starts: centre height range
+
+
+@dataclasses.dataclass(frozen=True)
+class Scenario:
+    """How the initial conditions of a task's episodes are drawn."""
+
+    num_spheres: int = 1  # K
+    start_table: float = 1.0  # share of episodes starting at rest on the table, at random x, y
+    start_goal: float = 0.0  # share starting at the goal, at rest (keep)
+    start_air: float = 0.0  # share starting in the air at random, moving at up to MAX_START_SPEED
+    fixed_goals: tuple[tuple[float, float, float], ...] | None = None  # per sphere; None: random goals
+    wind_fraction: float = 0.0  # largest wind as a fraction of max_emitter_speed (0.2: the paper's 20%)
+    wind_share: float = 1.0  # share of episodes with wind (the others have none)
+
+
+@dataclasses.dataclass(frozen=True)
+class Task:
+    """One evaluated task: its episodes, the policy that serves it and how that policy is trained."""
+
+    name: str
+    kind: str  # metric set: "keep" (within 5 at every step), "move", "two_objects"
+    eval: Scenario  # the episodes it is evaluated on
+    policy: str  # the pretrained policy that serves it (models/pretrained/<policy>)
+    train: Scenario  # the episodes its policy is trained on
+    beta: float = 0.001  # weight of the emitted energy in the loss
+    init_from: str | None = None  # pretrained policy to fine-tune from (energy: "move")
+
+
+# One policy for keep / move, with and without wind: every start kind, wind in half of the episodes.
+GENERAL = Scenario(start_table=0.5, start_goal=0.25, start_air=0.25, wind_fraction=0.2, wind_share=0.5)
+TWO_GOALS = ((-10.0, 50.0, 20.0), (110.0, 50.0, 20.0))
+
+TASKS: dict[str, Task] = {
+    t.name: t
+    for t in [
+        Task("keep", "keep", Scenario(start_table=0.0, start_goal=1.0), "move", GENERAL),
+        Task("keep_wind", "keep", Scenario(start_table=0.0, start_goal=1.0, wind_fraction=0.2), "move", GENERAL),
+        Task("move", "move", Scenario(), "move", GENERAL),
+        Task("move_wind", "move", Scenario(wind_fraction=0.2), "move", GENERAL),
+        Task("two_objects", "two_objects", Scenario(num_spheres=2, fixed_goals=TWO_GOALS), "two_objects",
+             Scenario(num_spheres=2, fixed_goals=TWO_GOALS, start_table=0.8, start_air=0.2)),
+        Task("energy", "move", Scenario(), "energy", GENERAL, beta=0.02, init_from="move"),
+    ]
+}
+
+
+def get_task(name: str) -> Task:
+    if name not in TASKS:
+        raise ValueError(f"unknown task '{name}'; choose one of {sorted(TASKS)}")
+    return TASKS[name]
+
+
+@dataclasses.dataclass(frozen=True)
+class Episodes:
+    """Initial conditions of B episodes.
+
+    positions, velocities, goals: [B, K, 3] (domain units, units / time); wind: [B, 2] (units / time).
+    """
+
+    positions: torch.Tensor
+    velocities: torch.Tensor
+    goals: torch.Tensor
+    wind: torch.Tensor
+
+
+def _uniform(shape, low, high, generator) -> torch.Tensor:
+    low, high = torch.as_tensor(low, dtype=torch.float64), torch.as_tensor(high, dtype=torch.float64)
+    return low + (high - low) * torch.rand(shape, generator=generator, dtype=torch.float64)
+
+
+def _table_positions(batch, spheres, radius, domain_size, generator) -> torch.Tensor:
+    """Resting starts [B, K, 3]; spheres of one episode are redrawn until none overlap."""
+    low, high = TABLE_MARGIN, domain_size - TABLE_MARGIN
+    xy = _uniform((batch, spheres, 2), low, high, generator)
+    for _ in range(1000):
+        gap = (xy[:, :, None] - xy[:, None]).norm(dim=-1) + torch.eye(spheres, dtype=xy.dtype) * 1e9
+        overlapping = (gap < 2 * radius + 1.0).any(dim=(1, 2))
+        if not overlapping.any():
+            break
+        xy[overlapping] = _uniform((int(overlapping.sum()), spheres, 2), low, high, generator)
+    z = torch.full((batch, spheres, 1), float(radius), dtype=xy.dtype)
+    return torch.cat([xy, z], dim=-1)
+
+
+def sample_episodes(
+    scenario: Scenario, batch_size: int, generator: torch.Generator, sphere_radius: float = 10.0,
+    domain_size: float = 100.0, max_emitter_speed: float = 2.0,
+) -> Episodes:
+    """Draw B episodes' initial conditions (float64 on the CPU; move them to the world's dtype/device)."""
+    b, k = batch_size, scenario.num_spheres
+    if scenario.fixed_goals is not None:
+        if len(scenario.fixed_goals) != k:
+            raise ValueError(f"scenario has {k} spheres but {len(scenario.fixed_goals)} fixed goals")
+        goals = torch.tensor(scenario.fixed_goals, dtype=torch.float64).expand(b, k, 3).clone()
+    else:
+        goals = _uniform((b, k, 3), GOAL_LOW, GOAL_HIGH, generator)
+
+    shares = torch.tensor([scenario.start_table, scenario.start_goal, scenario.start_air], dtype=torch.float64)
+    if (shares < 0).any() or shares.sum() <= 0:
+        raise ValueError(f"start shares must be >= 0 and not all zero, got {shares.tolist()}")
+    kind = torch.multinomial(shares, b, replacement=True, generator=generator)  # [B]: 0 table, 1 goal, 2 air
+
+    table = _table_positions(b, k, sphere_radius, domain_size, generator)
+    air = torch.cat([_uniform((b, k, 2), TABLE_MARGIN + 5, domain_size - TABLE_MARGIN - 5, generator),
+                     _uniform((b, k, 1), *AIR_HEIGHT, generator)], dim=-1)
+    if k > 1:  # spheres of one episode in the air could overlap; start them on the table instead
+        air = table
+    air_velocity = _uniform((b, k, 3), -MAX_START_SPEED, MAX_START_SPEED, generator)
+    select = kind[:, None, None]
+    positions = torch.where(select == 0, table, torch.where(select == 1, goals, air))
+    velocities = torch.where(select == 2, air_velocity, torch.zeros_like(air_velocity))
+
+    speed = _uniform((b,), 0.0, scenario.wind_fraction * max_emitter_speed, generator)
+    speed = speed * (torch.rand(b, generator=generator, dtype=torch.float64) < scenario.wind_share)
+    angle = _uniform((b,), 0.0, 2 * math.pi, generator)
+    wind = torch.stack([speed * torch.cos(angle), speed * torch.sin(angle)], dim=-1)
+    return Episodes(positions=positions, velocities=velocities, goals=goals, wind=wind)

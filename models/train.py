@@ -1,0 +1,264 @@
+"""Train a controller through the differentiable simulator (paper, "Training").
+
+    fluid-streams train --task move --export move                  # one process
+    torchrun --nproc-per-node 2 -m models.train --task move        # data-parallel (gloo on CPU, nccl on CUDA)
+
+Each iteration draws a batch of episodes (models.tasks), runs an episode of random length in
+[min_steps, max_steps] under the policy, the first steps without gradients, and backpropagates the loss of
+eq. (loss) through the last `backprop_steps` (truncated BPTT):
+
+    L = |x_N - g|^2 + alpha * sum_k |x_k - g|^2 + beta * sum_k |u_k|^2,   alpha = 1 / N,
+
+summed over spheres, averaged over the batch, k running over the backpropagated window of N steps.
+Every iteration's randomness (episodes, length, dropout) is seeded by (seed, rank, iteration), so a resumed
+run replays exactly what an uninterrupted one would have done. The policy sees only sphere state, so most
+iterations can run on a coarse grid and the last `final_iterations` on the paper's 32^3 (curriculum).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import pathlib
+import time
+from typing import Annotated
+
+import torch
+import tyro
+from tqdm import tqdm
+
+import sim
+from models import pretrained
+from models.controller import ControllerConfig, RecurrentConvController
+from models.tasks import Task, get_task, sample_episodes
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Everything a training run depends on (saved in every checkpoint)."""
+
+    iterations: int = 2000  # total optimiser steps, the paper's 2000
+    batch_size: int = 2  # episodes per process and iteration (cost grows ~linearly with it on CPU)
+    resolution: int = 16  # simulation grid for the first iterations - final_iterations
+    final_resolution: int = 32  # grid for the last final_iterations (the paper's 32^3)
+    final_iterations: int = 0  # iterations at final_resolution at the end of the run (curriculum)
+    min_steps: int = 80  # shortest episode, steps
+    max_steps: int = 280  # longest episode, steps (the length is uniform in [min_steps, max_steps])
+    backprop_steps: int = 80  # truncated BPTT: gradients flow through the last this many steps
+    lr: float = 3e-4  # Adam learning rate (the paper: stable in [1e-4, 1e-3])
+    grad_clip: float = 1.0  # max global gradient norm
+    beta: float | None = None  # energy weight; None: the task's (0.001, energy 0.02)
+    seed: int = 0  # seeds the initial weights and every iteration's episodes
+    device: str = "auto"  # "auto" (cuda if available), "cpu", "cuda", "cuda:N"
+    threads: int = 1  # torch CPU threads per process (1 measured fastest on the 2-core machine)
+    run_dir: str = ""  # checkpoints and logs; "" -> runs/<task>
+    checkpoint_minutes: float = 5.0  # wall time between checkpoints (one is also written at the end)
+    resume: bool = False  # continue from run_dir/checkpoint.pt
+    init_from: str | None = "task"  # pretrained policy to start from; "task": the task's (energy: move)
+    export: str | None = None  # also save the policy to models/pretrained/<export>/ at every checkpoint
+    progress: bool = True  # tqdm progress bar (rank 0)
+    controller: ControllerConfig = dataclasses.field(default_factory=ControllerConfig)  # architecture
+
+
+def _episode_loss(policy, world: sim.World, task: Task, cfg: TrainConfig, beta: float, generator, device):
+    """Run one batch of episodes; returns (loss, final distance [B, K]) for the backpropagated window."""
+    dtype = world.dtype
+    scenario = task.train
+    simc = world.cfg
+    episodes = sample_episodes(scenario, cfg.batch_size, generator, simc.sphere_radius, simc.domain_size,
+                               simc.max_emitter_speed)
+    steps = int(torch.randint(cfg.min_steps, cfg.max_steps + 1, (1,), generator=generator))
+    goals = episodes.goals.to(device, dtype)
+    state = world.reset(positions=episodes.positions.to(device, dtype),
+                        velocities=episodes.velocities.to(device, dtype), wind=episodes.wind.to(device, dtype))
+    module = policy.module if hasattr(policy, "module") else policy
+    h = module.initial_hidden(cfg.batch_size)  # [B, M_h, G, G]
+
+    with torch.no_grad():  # warm-up: no graph kept
+        for _ in range(steps - cfg.backprop_steps):
+            outputs, h = policy(state.positions, state.velocities, goals, h)
+            state = world.step(state, outputs)
+    state, h = state.detach(), h.detach()
+
+    window = min(cfg.backprop_steps, steps)
+    path = torch.zeros(cfg.batch_size, device=device, dtype=dtype)  # sum_k |x_k - g|^2, [B]
+    energy = torch.zeros_like(path)  # sum_k |u_k|^2, [B]
+    for _ in range(window):
+        outputs, h = policy(state.positions, state.velocities, goals, h)  # [B, G, G]
+        state = world.step(state, outputs)
+        path = path + ((state.positions - goals) ** 2).sum(dim=(1, 2))
+        energy = energy + (outputs**2).sum(dim=(1, 2))
+    final = ((state.positions - goals) ** 2).sum(dim=(1, 2))  # [B]
+    loss = (final + path / window + beta * energy).mean()
+    return loss, (state.positions - goals).detach().norm(dim=-1)
+
+
+def _seed_iteration(seed: int, rank: int, iteration: int, generator: torch.Generator):
+    """Per-iteration seeding: the run is reproducible and resumable at any iteration boundary."""
+    value = (seed * 1_000_003 + rank) * 1_000_033 + iteration
+    generator.manual_seed(value)
+    torch.manual_seed(value + 1)
+
+
+def _distributed() -> tuple[int, int]:
+    """(rank, world size); initialises torch.distributed under torchrun."""
+    world_size = int(os.environ.get("WORLD_SIZE", "1"))
+    if world_size > 1 and not torch.distributed.is_initialized():
+        backend = "nccl" if torch.cuda.is_available() else "gloo"
+        torch.distributed.init_process_group(backend)
+    return (torch.distributed.get_rank(), world_size) if world_size > 1 else (0, 1)
+
+
+def _resolve_device(name: str, rank: int) -> torch.device:
+    if name == "auto":
+        name = f"cuda:{int(os.environ.get('LOCAL_RANK', rank))}" if torch.cuda.is_available() else "cpu"
+    return torch.device(name)
+
+
+def _save_checkpoint(path: pathlib.Path, policy, optimizer, iteration: int, cfg: TrainConfig, task: str):
+    data = {
+        "policy": policy.state_dict(),
+        "optimizer": optimizer.state_dict(),
+        "iteration": iteration,
+        "task": task,
+        "train_config": json.dumps(dataclasses.asdict(cfg)),
+    }
+    tmp = path.with_suffix(".tmp")
+    torch.save(data, tmp)
+    tmp.replace(path)
+
+
+def _load_checkpoint(path: pathlib.Path) -> dict:
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=True)
+        for key in ("policy", "optimizer", "iteration", "task", "train_config"):
+            if key not in data:
+                raise KeyError(key)
+        data["train_config"] = json.loads(data["train_config"])
+    except FileNotFoundError as err:
+        raise ValueError(f"--resume: no checkpoint at {path}") from err
+    except Exception as err:  # torch.load raises many kinds for a corrupt file
+        raise ValueError(f"checkpoint {path} is corrupt or not a training checkpoint: {err!r}") from err
+    return data
+
+
+def _training_log(run_dir: pathlib.Path, start_iteration: int):
+    """The JSONL metrics log, dropping any lines past the checkpoint we resume from."""
+    log_path = run_dir / "metrics.jsonl"
+    kept = []
+    if start_iteration > 0 and log_path.exists():
+        kept = [line for line in log_path.read_text().splitlines()
+                if line.strip() and json.loads(line)["iteration"] < start_iteration]
+    log_path.write_text("".join(line + "\n" for line in kept))
+    return log_path.open("a")
+
+
+def _tensorboard(run_dir: pathlib.Path):
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:  # tensorboard is optional
+        return None
+    return SummaryWriter(str(run_dir / "tensorboard"))
+
+
+def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPrefixes] = TrainConfig()) -> dict:
+    """Train a policy for a task (keep, keep_wind, move, move_wind, two_objects, energy).
+
+    Returns the last iteration's metrics. Checkpoints go to config.run_dir (default runs/<task>).
+    """
+    cfg = config
+    spec = get_task(task)
+    if not cfg.min_steps <= cfg.max_steps or cfg.backprop_steps < 1 or cfg.backprop_steps > cfg.min_steps:
+        raise ValueError("need 1 <= backprop_steps <= min_steps <= max_steps")
+    if cfg.controller.num_spheres != spec.train.num_spheres:
+        cfg = dataclasses.replace(cfg, controller=dataclasses.replace(cfg.controller,
+                                                                      num_spheres=spec.train.num_spheres))
+    rank, world_size = _distributed()
+    device = _resolve_device(cfg.device, rank)
+    torch.set_num_threads(cfg.threads)
+    run_dir = pathlib.Path(cfg.run_dir or f"runs/{task}")
+    checkpoint_path = run_dir / "checkpoint.pt"
+    beta = spec.beta if cfg.beta is None else cfg.beta
+
+    torch.manual_seed(cfg.seed)  # identical initial weights on every rank
+    policy = RecurrentConvController(cfg.controller)
+    init_from = spec.init_from if cfg.init_from == "task" else cfg.init_from
+    if init_from and not cfg.resume:
+        source = pretrained.load_pretrained(init_from)
+        if source.config != cfg.controller:
+            raise ValueError(f"--init-from {init_from}: its controller config {source.config} differs from "
+                             f"this run's {cfg.controller}")
+        policy.load_state_dict(source.state_dict())
+    policy.to(device).train()
+    optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.lr)
+    start = 0
+    if cfg.resume:
+        data = _load_checkpoint(checkpoint_path)
+        saved = ControllerConfig.from_dict(data["train_config"]["controller"])
+        if data["task"] != task or saved != cfg.controller:
+            raise ValueError(f"checkpoint {checkpoint_path} is for task '{data['task']}' with {saved}; "
+                             f"this run is task '{task}' with {cfg.controller}")
+        policy.load_state_dict(data["policy"])
+        optimizer.load_state_dict(data["optimizer"])
+        start = int(data["iteration"])
+    model = policy
+    if world_size > 1:
+        model = torch.nn.parallel.DistributedDataParallel(policy, device_ids=[device] if device.type == "cuda"
+                                                          else None)
+
+    worlds: dict[int, sim.World] = {}
+    generator = torch.Generator()
+    log_file = tb = None
+    if rank == 0:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        log_file, tb = _training_log(run_dir, start), _tensorboard(run_dir)
+    bar = tqdm(total=cfg.iterations, initial=start, disable=rank != 0 or not cfg.progress, mininterval=5.0,
+               desc=f"train {task}")
+    last_checkpoint = time.monotonic()
+    record: dict = {}
+    for iteration in range(start, cfg.iterations):
+        began = time.monotonic()
+        final_stage = iteration >= cfg.iterations - cfg.final_iterations
+        resolution = cfg.final_resolution if final_stage else cfg.resolution
+        if resolution not in worlds:
+            worlds[resolution] = sim.World(sim.SimConfig(resolution=resolution, smoke=False),
+                                           batch_size=cfg.batch_size, num_spheres=spec.train.num_spheres,
+                                           device=device)
+        _seed_iteration(cfg.seed, rank, iteration, generator)
+        loss, distance = _episode_loss(model, worlds[resolution], spec, cfg, beta, generator, device)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()  # DDP averages the gradients over processes here
+        grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)
+        optimizer.step()
+
+        record = {"iteration": iteration, "loss": loss.item(), "final_distance": distance.mean().item(),
+                  "grad_norm": grad_norm.item(), "resolution": resolution,
+                  "seconds": round(time.monotonic() - began, 3)}
+        bar.update(1)
+        bar.set_postfix(loss=f"{record['loss']:.1f}", dist=f"{record['final_distance']:.1f}", refresh=False)
+        if rank == 0:
+            log_file.write(json.dumps(record) + "\n")
+            log_file.flush()
+            if tb is not None:
+                for key in ("loss", "final_distance", "grad_norm"):
+                    tb.add_scalar(key, record[key], iteration)
+            done = iteration + 1 == cfg.iterations
+            if done or time.monotonic() - last_checkpoint > 60 * cfg.checkpoint_minutes:
+                _save_checkpoint(checkpoint_path, policy, optimizer, iteration + 1, cfg, task)
+                if cfg.export:
+                    pretrained.save_policy(policy, pretrained.PRETRAINED_DIR / cfg.export, {
+                        "task": task, "iterations": iteration + 1, "resolution": resolution,
+                        "batch_size": cfg.batch_size * world_size, "beta": beta, "lr": cfg.lr,
+                        "seed": cfg.seed})
+                last_checkpoint = time.monotonic()
+    bar.close()
+    if log_file is not None:
+        log_file.close()
+    if tb is not None:
+        tb.close()
+    return record
+
+
+if __name__ == "__main__":
+    tyro.cli(main)

@@ -1,0 +1,82 @@
+import math
+
+import pytest
+import torch
+
+from models.features import MAPS_PER_SPHERE, FeatureScales, footprint_mask, observation_maps
+
+SCALES = FeatureScales()
+VELOCITY_MAP = 2  # channel of the xy velocity map within a sphere's seven
+
+
+def maps_for(position, velocity, goal=(50.0, 50.0, 30.0)):
+    as_tensor = lambda v: torch.tensor([[v]], dtype=torch.float64)  # noqa: E731
+    return observation_maps(as_tensor(position), as_tensor(velocity), as_tensor(goal), SCALES)[0]
+
+
+def test_shapes_for_any_number_of_spheres():
+    for spheres in (1, 2, 3):
+        x = torch.rand(4, spheres, 3) * 80 + 10
+        maps = observation_maps(x, torch.randn(4, spheres, 3), x, SCALES)
+        assert maps.shape == (4, MAPS_PER_SPHERE * spheres, 8, 8)
+        assert MAPS_PER_SPHERE == 7
+
+
+def test_mask_sums_to_the_footprint():
+    area = math.pi * SCALES.sphere_radius**2
+    for centre in ([50.0, 50.0], [31.3, 62.9], [20.0, 80.0]):
+        mask = footprint_mask(torch.tensor([centre]), SCALES)[0]
+        assert mask.min() >= 0 and mask.max() <= 1
+        assert mask.sum().item() * SCALES.tile**2 == pytest.approx(area, rel=0.01)
+    # At the table's corner only a quarter of the disc lies over the emitters.
+    corner = footprint_mask(torch.tensor([[0.0, 0.0]]), SCALES)[0]
+    assert corner.sum().item() * SCALES.tile**2 == pytest.approx(area / 4, rel=0.03)
+
+
+def test_mask_covers_the_tiles_under_the_sphere():
+    mask = footprint_mask(torch.tensor([[56.25, 56.25]]), SCALES)[0]  # centre of tile (4, 4)
+    assert mask[4, 4] == pytest.approx(1.0)
+    assert mask[0, 0] == 0 and mask[4, 7] == 0
+
+
+def test_velocity_map_changes_sign_with_velocity():
+    centres = (torch.arange(8, dtype=torch.float64) + 0.5) * SCALES.tile
+    still = maps_for([40.0, 55.0, 30.0], [0.0, 0.0, 0.0])[VELOCITY_MAP]
+    assert still.abs().max() == 0
+    for axis in (0, 1):
+        velocity = [0.0, 0.0, 0.0]
+        velocity[axis] = 0.4
+        forward = maps_for([40.0, 55.0, 30.0], velocity)[VELOCITY_MAP]
+        velocity[axis] = -0.4
+        backward = maps_for([40.0, 55.0, 30.0], velocity)[VELOCITY_MAP]
+        # The first moment of the map along the moving axis points the way the sphere moves.
+        moment = lambda m: (m.sum(dim=1 - axis) * centres).sum()  # noqa: E731
+        assert moment(forward) > 0 > moment(backward)
+        assert forward.abs().max() > 0.1
+        assert torch.corrcoef(torch.stack([forward.flatten(), backward.flatten()]))[0, 1] < -0.8
+
+
+def test_height_vertical_velocity_and_goal_maps():
+    maps = maps_for([56.25, 56.25, 40.0], [0.0, 0.0, -0.5], goal=[6.25, 50.0, 25.0])
+    mask = maps[0]
+    assert torch.allclose(maps[1], mask * 40.0 / SCALES.length_scale)
+    assert torch.allclose(maps[3], mask * -0.5 / SCALES.speed_scale)
+    assert maps[4][0, 3] == 0 and maps[4][7, 3] == pytest.approx(87.5 / SCALES.length_scale)  # |gx - x_i|
+    assert torch.allclose(maps[4][:, 0], maps[4][:, 5])  # constant along y
+    assert torch.allclose(maps[6], torch.full((8, 8), 25.0 / SCALES.length_scale, dtype=torch.float64))
+
+
+def test_maps_are_differentiable_in_the_sphere_state():
+    position = torch.tensor([[[43.0, 51.0, 30.0]]], requires_grad=True)
+    velocity = torch.tensor([[[0.3, -0.2, 0.1]]], requires_grad=True)
+    maps = observation_maps(position, velocity, torch.tensor([[[50.0, 50.0, 30.0]]]), SCALES)
+    (maps * torch.randn_like(maps)).sum().backward()
+    assert position.grad.abs().sum() > 0 and velocity.grad.abs().sum() > 0
+
+
+def test_bad_input_is_a_value_error():
+    x = torch.full((1, 1, 3), 50.0)
+    with pytest.raises(ValueError, match="NaN"):
+        observation_maps(x, x, torch.tensor([[[float("nan"), 50.0, 30.0]]]), SCALES)
+    with pytest.raises(ValueError, match="shape"):
+        observation_maps(x, x, torch.zeros(1, 2, 3), SCALES)
