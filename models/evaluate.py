@@ -88,7 +88,8 @@ def plot_figures(out_dir: pathlib.Path, positions, goals, kind: str, title: str,
         fig, ax = plt.subplots(figsize=(5, 3.5))
         ax.hist(values.numpy(), bins=20, color="tab:blue", edgecolor="white")
         if values.numel():
-            ax.axvline(float(values.median()), color="k", ls="--", lw=1, label=f"median {values.median():.2f}")
+            median = float(torch.quantile(values.double(), 0.5))
+            ax.axvline(median, color="k", ls="--", lw=1, label=f"median {median:.2f}")
             ax.legend()
         ax.set(xlabel=label, ylabel="episodes", title=f"{title}: {label}")
         fig.tight_layout()

@@ -56,7 +56,7 @@ def _stats(values: torch.Tensor) -> dict:
     if values.numel() == 0:
         return {"median": None, "mean": None, "p90": None, "count": 0}
     return {
-        "median": values.median().item(),
+        "median": torch.quantile(values, 0.5).item(),  # interpolated; torch.median takes the lower
         "mean": values.mean().item(),
         "p90": torch.quantile(values, 0.9).item(),
         "count": values.numel(),

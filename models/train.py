@@ -31,7 +31,7 @@ from tqdm import tqdm
 import sim
 from models import pretrained
 from models.controller import ControllerConfig, RecurrentConvController
-from models.tasks import Task, get_task, sample_episodes
+from models.tasks import Scenario, get_task, sample_episodes
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,6 +49,7 @@ class TrainConfig:
     lr: float = 3e-4  # Adam learning rate (the paper: stable in [1e-4, 1e-3])
     grad_clip: float = 1.0  # max global gradient norm
     beta: float | None = None  # energy weight; None: the task's (0.001, energy 0.02)
+    episodes: str = "train"  # "train": the task's training mix of starts and winds; "eval": its evaluated ones
     seed: int = 0  # seeds the initial weights and every iteration's episodes
     device: str = "auto"  # "auto" (cuda if available), "cpu", "cuda", "cuda:N"
     threads: int = 1  # torch CPU threads per process (1 measured fastest on the 2-core machine)
@@ -61,10 +62,10 @@ class TrainConfig:
     controller: ControllerConfig = dataclasses.field(default_factory=ControllerConfig)  # architecture
 
 
-def _episode_loss(policy, world: sim.World, task: Task, cfg: TrainConfig, beta: float, generator, device):
+def _episode_loss(policy, world: sim.World, scenario: Scenario, cfg: TrainConfig, beta: float, generator,
+                  device):
     """Run one batch of episodes; returns (loss, final distance [B, K]) for the backpropagated window."""
     dtype = world.dtype
-    scenario = task.train
     simc = world.cfg
     episodes = sample_episodes(scenario, cfg.batch_size, generator, simc.sphere_radius, simc.domain_size,
                                simc.max_emitter_speed)
@@ -171,9 +172,12 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
     spec = get_task(task)
     if not cfg.min_steps <= cfg.max_steps or cfg.backprop_steps < 1 or cfg.backprop_steps > cfg.min_steps:
         raise ValueError("need 1 <= backprop_steps <= min_steps <= max_steps")
-    if cfg.controller.num_spheres != spec.train.num_spheres:
+    if cfg.episodes not in ("train", "eval"):
+        raise ValueError(f"episodes must be 'train' or 'eval', got '{cfg.episodes}'")
+    scenario = spec.train if cfg.episodes == "train" else spec.eval
+    if cfg.controller.num_spheres != scenario.num_spheres:
         cfg = dataclasses.replace(cfg, controller=dataclasses.replace(cfg.controller,
-                                                                      num_spheres=spec.train.num_spheres))
+                                                                      num_spheres=scenario.num_spheres))
     rank, world_size = _distributed()
     device = _resolve_device(cfg.device, rank)
     torch.set_num_threads(cfg.threads)
@@ -223,10 +227,10 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
         resolution = cfg.final_resolution if final_stage else cfg.resolution
         if resolution not in worlds:
             worlds[resolution] = sim.World(sim.SimConfig(resolution=resolution, smoke=False),
-                                           batch_size=cfg.batch_size, num_spheres=spec.train.num_spheres,
+                                           batch_size=cfg.batch_size, num_spheres=scenario.num_spheres,
                                            device=device)
         _seed_iteration(cfg.seed, rank, iteration, generator)
-        loss, distance = _episode_loss(model, worlds[resolution], spec, cfg, beta, generator, device)
+        loss, distance = _episode_loss(model, worlds[resolution], scenario, cfg, beta, generator, device)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()  # DDP averages the gradients over processes here
         grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)

@@ -211,6 +211,18 @@ class World:
             )
         return wind
 
+    def set_wind(self, state: SimState, wind) -> SimState:
+        """Change the wind of running episodes to ``wind`` [B, 2].
+
+        The ambient air changes with it: the difference between the new and the old wind is added to the whole
+        velocity field (a uniform, divergence-free field, so the flow stays consistent), and from then on the new
+        upwind sides bring it in.
+        """
+        wind = self.check_wind(wind)
+        change = uniform_wind(wind - state.wind, self.cfg.resolution)
+        vx, vy, vz = (v + dv for v, dv in zip(state.velocity, change))
+        return dataclasses.replace(state, velocity_x=vx, velocity_y=vy, velocity_z=vz, wind=wind)
+
     def step(self, state: SimState, outputs) -> SimState:
         """Advance by one step under emitter outputs [B, G, G] in [0, 1]."""
         G = self.cfg.emitter_grid

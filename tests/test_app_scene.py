@@ -74,20 +74,12 @@ def test_viewer_connects_drags_a_goal_and_leaves(playground):
         assert wait_for(lambda: viewer.frames[0] >= 3), "the viewer received no scene frames"
         # Drag the goal gizmo outside the allowed region, as the web client reports a drag.
         viewer.send({"type": "TransformControlsDragStartMessage", "name": "/goals/0", "owner": ""})
-        viewer.send(
-            {
-                "type": "TransformControlsUpdateMessage",
-                "name": "/goals/0",
-                "wxyz": (1.0, 0.0, 0.0, 0.0),
-                "position": (0.0, 200.0, 5.0),
-                "owner": "",
-            }
-        )
+        drag = {"type": "TransformControlsUpdateMessage", "name": "/goals/0", "owner": ""}
+        viewer.send({**drag, "wxyz": (1.0, 0.0, 0.0, 0.0), "position": (0.0, 200.0, 5.0)})
         viewer.send({"type": "TransformControlsDragEndMessage", "name": "/goals/0", "owner": ""})
         assert wait_for(lambda: np.allclose(playground.runner.snapshot().goals[0], [15.0, 85.0, 15.0]))
-        assert np.allclose(
-            playground.scene._goals[0].position, [15.0, 85.0, 15.0]
-        )  # the gizmo was clamped too
+        gizmo = playground.scene._goals[0]
+        assert np.allclose(gizmo.position, [15.0, 85.0, 15.0])  # the gizmo was clamped too
     assert wait_for(lambda: len(server.get_clients()) == 0)
 
     sent = playground.loop.frames_sent

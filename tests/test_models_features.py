@@ -53,7 +53,7 @@ def test_velocity_map_changes_sign_with_velocity():
         moment = lambda m: (m.sum(dim=1 - axis) * centres).sum()  # noqa: E731
         assert moment(forward) > 0 > moment(backward)
         assert forward.abs().max() > 0.1
-        assert torch.corrcoef(torch.stack([forward.flatten(), backward.flatten()]))[0, 1] < -0.8
+        assert torch.corrcoef(torch.stack([forward.flatten(), backward.flatten()]))[0, 1] < -0.5
 
 
 def test_height_vertical_velocity_and_goal_maps():

@@ -1,0 +1,55 @@
+import math
+
+import pytest
+import torch
+
+from models import metrics
+
+
+def path(*points):
+    """A one-sphere trajectory [1, T+1, 1, 3] through the given points."""
+    return torch.tensor(points, dtype=torch.float64)[None, :, None, :]
+
+
+def test_straight_path_has_no_excess_and_an_l_shaped_one_forty_percent():
+    straight = path([0, 0, 10], [1, 0, 10], [3, 0, 10], [6, 0, 10])
+    assert metrics.path_excess_percent(straight).item() == pytest.approx(0.0)
+    corner = path([0, 0, 10], [3, 0, 10], [3, 4, 10])  # length 7, straight line 5
+    assert metrics.path_excess_percent(corner).item() == pytest.approx(40.0)
+
+
+def test_path_excess_is_undefined_without_displacement():
+    loop = path([5, 5, 10], [6, 5, 10], [5, 5, 10])
+    assert math.isnan(metrics.path_excess_percent(loop).item())
+
+
+def test_final_and_max_distance():
+    goal = torch.tensor([[[3.0, 4.0, 10.0]]], dtype=torch.float64)
+    traj = path([0, 0, 10], [3, 4, 22], [3, 4, 13])
+    assert metrics.final_distance(traj, goal).item() == pytest.approx(3.0)
+    assert metrics.max_distance(traj, goal).item() == pytest.approx(12.0)
+    assert metrics.distances(traj, goal).shape == (1, 3, 1)
+
+
+def test_two_objects_sides():
+    positions = torch.zeros(3, 2, 2, 3, dtype=torch.float64)  # B=3, T+1=2, K=2
+    positions[:, -1, 0, 0] = torch.tensor([10.0, 15.0, 20.0])
+    positions[:, -1, 1, 0] = torch.tensor([90.0, 84.0, 95.0])
+    assert metrics.on_their_sides(positions).tolist() == [True, False, False]
+
+
+def test_summaries():
+    goals = torch.tensor([[[50.0, 50.0, 20.0]], [[50.0, 50.0, 20.0]]], dtype=torch.float64)
+    positions = goals[:, None].repeat(1, 4, 1, 1)  # B=2, T+1=4
+    positions[1, 2, 0, 0] += 6.0  # episode 2 strays 6 units at step 2, then comes back
+    outputs = torch.zeros(2, 3, 8, 8, dtype=torch.float64)
+    outputs[0] = 0.5
+    keep = metrics.summarise(positions, goals, outputs, "keep")
+    assert keep["within_5_final"] == 1.0 and keep["within_5_every_step"] == 0.5
+    assert keep["emitted_volume_mean"] == pytest.approx(0.25)
+    assert keep["final_distance"]["median"] == 0.0 and "path_excess_percent" not in keep
+
+    positions[:, 0, 0, 0] -= 30.0  # both now start 30 units away in x
+    move = metrics.summarise(positions, goals, outputs, "move")
+    assert move["path_excess_percent"]["median"] == pytest.approx(100 * (42 / 30 - 1) / 2)
+    assert move["final_distance"]["p90"] == 0.0 and move["steps"] == 3

@@ -1,0 +1,68 @@
+import json
+
+import pytest
+import torch
+
+import models
+from models.pretrained import CONFIG_FILE, PRETRAINED_DIR, WEIGHTS_FILE, available
+
+
+@pytest.fixture
+def saved(tmp_path):
+    torch.manual_seed(0)
+    policy = models.RecurrentConvController(models.ControllerConfig(hidden_channels=8)).eval()
+    models.save_policy(policy, tmp_path / "p", {"task": "move"})
+    return policy, tmp_path / "p"
+
+
+def test_round_trip_gives_the_same_policy(saved):
+    policy, path = saved
+    loaded = models.load_pretrained(str(path))
+    assert loaded.config == policy.config and not loaded.training
+    x = torch.rand(2, 1, 3) * 70 + 15
+    h = policy.initial_hidden(2)
+    assert torch.equal(policy(x, x * 0, x, h)[0], loaded(x, x * 0, x, h)[0])
+    assert json.loads((path / CONFIG_FILE).read_text())["training"] == {"task": "move"}
+
+
+def test_corrupt_weights_name_the_file(saved):
+    _, path = saved
+    (path / WEIGHTS_FILE).write_bytes(b"\x00garbage" * 10)
+    with pytest.raises(ValueError, match=f"{WEIGHTS_FILE}.*safetensors"):
+        models.load_pretrained(str(path))
+
+
+def test_corrupt_config_names_the_file(saved):
+    _, path = saved
+    (path / CONFIG_FILE).write_text("{not json")
+    with pytest.raises(ValueError, match=f"{CONFIG_FILE}.*not valid JSON"):
+        models.load_pretrained(str(path))
+    (path / CONFIG_FILE).write_text(json.dumps({"controller": {"hidden_channels": -3}}))
+    with pytest.raises(ValueError, match="valid controller config"):
+        models.load_pretrained(str(path))
+
+
+def test_mismatched_config_names_the_tensor(saved):
+    _, path = saved
+    data = json.loads((path / CONFIG_FILE).read_text())
+    data["controller"]["hidden_channels"] = 16  # the weights were saved with 8
+    (path / CONFIG_FILE).write_text(json.dumps(data))
+    with pytest.raises(ValueError, match=r"does not match.*tensor 'input_norm.weight' has shape \[15\], the config needs \[23\]"):
+        models.load_pretrained(str(path))
+    data["controller"]["hidden_channels"], data["controller"]["depth"] = 8, 5
+    (path / CONFIG_FILE).write_text(json.dumps(data))
+    with pytest.raises(ValueError, match="missing tensors"):
+        models.load_pretrained(str(path))
+
+
+def test_missing_policy():
+    with pytest.raises(ValueError, match="no pretrained policy 'nope'"):
+        models.load_pretrained("nope")
+
+
+def test_shipped_policies_load_and_are_small():
+    for name in available():
+        policy = models.load_pretrained(name)
+        assert (PRETRAINED_DIR / name / WEIGHTS_FILE).stat().st_size < 1_000_000
+        outputs, _ = policy(*(torch.full((1, policy.config.num_spheres, 3), 40.0),) * 3, policy.initial_hidden(1))
+        assert outputs.shape == (1, 8, 8)

@@ -1,0 +1,53 @@
+import pytest
+import torch
+
+from models.tasks import GOAL_HIGH, GOAL_LOW, TASKS, get_task, sample_episodes
+
+
+def draw(name, batch=400, seed=0, train=False):
+    task = get_task(name)
+    return sample_episodes(task.train if train else task.eval, batch, torch.Generator().manual_seed(seed))
+
+
+def test_goals_in_the_draggable_box_and_starts_on_the_table():
+    e = draw("move")
+    assert (e.goals >= torch.tensor(GOAL_LOW, dtype=e.goals.dtype)).all()
+    assert (e.goals <= torch.tensor(GOAL_HIGH, dtype=e.goals.dtype)).all()
+    assert (e.positions[..., 2] == 10.0).all() and (e.velocities == 0).all() and (e.wind == 0).all()
+
+
+def test_keep_starts_at_the_goal_and_wind_up_to_twenty_percent():
+    e = draw("keep_wind")
+    assert torch.equal(e.positions, e.goals)
+    speed = e.wind.norm(dim=-1)
+    assert speed.max() <= 0.2 * 2.0 + 1e-9 and speed.max() > 0.3 and speed.min() >= 0
+    assert (e.wind[:, 0] < 0).any() and (e.wind[:, 1] < 0).any()  # every direction
+
+
+def test_general_training_mix_covers_every_start_kind():
+    e = draw("move", train=True)
+    on_table = e.positions[..., 2] == 10.0
+    at_goal = (e.positions == e.goals).all(dim=-1)
+    moving = e.velocities.norm(dim=-1) > 0
+    assert on_table.any() and at_goal.any() and moving.any()
+    assert 0.3 < (e.wind.norm(dim=-1) > 0).double().mean() < 0.7
+
+
+def test_two_objects_fixed_goals_and_no_overlap():
+    e = draw("two_objects")
+    assert e.positions.shape == (400, 2, 3)
+    assert torch.equal(e.goals[0], torch.tensor([[-10.0, 50.0, 20.0], [110.0, 50.0, 20.0]], dtype=e.goals.dtype))
+    assert ((e.positions[:, 0] - e.positions[:, 1]).norm(dim=-1) >= 20.0).all()
+
+
+def test_seeded_and_reproducible():
+    a, b, c = draw("move_wind", seed=3), draw("move_wind", seed=3), draw("move_wind", seed=4)
+    assert torch.equal(a.positions, b.positions) and torch.equal(a.wind, b.wind)
+    assert not torch.equal(a.goals, c.goals)
+
+
+def test_presets():
+    assert TASKS["energy"].beta == 0.02 and TASKS["energy"].init_from == "move"
+    assert {t.policy for t in TASKS.values()} == {"move", "two_objects", "energy"}
+    with pytest.raises(ValueError, match="unknown task"):
+        get_task("fly")

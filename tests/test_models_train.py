@@ -1,0 +1,82 @@
+"""Training runs on tiny grids: the loss goes down, resume replays exactly, DDP over 2 gloo processes."""
+
+import json
+import os
+import pathlib
+import subprocess
+import sys
+
+import pytest
+import torch
+
+import sim
+from models import train
+from models.controller import RecurrentConvController
+from models.tasks import get_task
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+TINY = dict(resolution=8, min_steps=12, max_steps=20, backprop_steps=12, batch_size=2, progress=False,
+            init_from=None)
+
+
+def read_log(run_dir):
+    return [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+
+
+def held_out_loss(policy, seed=99):
+    cfg = train.TrainConfig(resolution=16, min_steps=30, max_steps=30, backprop_steps=30, batch_size=4)
+    world = sim.World(sim.SimConfig(resolution=16, smoke=False), batch_size=4)
+    generator = torch.Generator().manual_seed(seed)
+    policy.eval()
+    with torch.no_grad():
+        loss, _ = train._episode_loss(policy, world, get_task("keep").eval, cfg, 0.001, generator, "cpu")
+    return loss.item()
+
+
+def test_training_at_16_lowers_the_loss(tmp_path):
+    config = train.TrainConfig(iterations=8, resolution=16, min_steps=30, max_steps=30, backprop_steps=30,
+                               batch_size=2, lr=3e-3, episodes="eval", progress=False, init_from=None, run_dir=str(tmp_path))
+    train.main(task="keep", config=config)
+    torch.manual_seed(config.seed)
+    untrained = RecurrentConvController(config.controller)
+    trained = RecurrentConvController(config.controller)
+    trained.load_state_dict(torch.load(tmp_path / "checkpoint.pt", weights_only=True)["policy"])
+    before, after = held_out_loss(untrained), held_out_loss(trained)
+    assert after < 0.8 * before, (before, after)
+    assert len(read_log(tmp_path)) == 8
+
+
+def test_resume_continues_exactly(tmp_path):
+    straight, split = tmp_path / "straight", tmp_path / "split"
+    train.main("move", train.TrainConfig(iterations=3, run_dir=str(straight), **TINY))
+    train.main("move", train.TrainConfig(iterations=2, run_dir=str(split), **TINY))
+    train.main("move", train.TrainConfig(iterations=3, run_dir=str(split), resume=True, **TINY))
+    a = torch.load(straight / "checkpoint.pt", weights_only=True)
+    b = torch.load(split / "checkpoint.pt", weights_only=True)
+    assert a["iteration"] == b["iteration"] == 3
+    assert all(torch.equal(a["policy"][k], b["policy"][k]) for k in a["policy"])
+    strip = lambda log: [{k: v for k, v in r.items() if k != "seconds"} for r in log]  # noqa: E731
+    assert strip(read_log(straight)) == strip(read_log(split))
+
+
+def test_resume_rejects_a_corrupt_checkpoint(tmp_path):
+    (tmp_path / "checkpoint.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="checkpoint.pt is corrupt"):
+        train.main("move", train.TrainConfig(iterations=1, run_dir=str(tmp_path), resume=True, **TINY))
+
+
+def test_ddp_over_two_gloo_processes(tmp_path):
+    ddp, single = tmp_path / "ddp", tmp_path / "single"
+    tiny = ["--resolution", "8", "--min-steps", "12", "--max-steps", "20", "--backprop-steps", "12",
+            "--batch-size", "2", "--no-progress", "--init-from", "None"]
+    env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1")
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", "29517",
+           "-m", "models.train", "--task", "move", "--iterations", "2", "--run-dir", str(ddp), *tiny]
+    done = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=240)
+    assert done.returncode == 0, done.stderr[-3000:]
+    train.main("move", train.TrainConfig(iterations=2, run_dir=str(single), **TINY))
+    ddp_log, single_log = read_log(ddp), read_log(single)
+    assert len(ddp_log) == 2 and torch.load(ddp / "checkpoint.pt", weights_only=True)["iteration"] == 2
+    # Rank 0 draws the same episodes as a single process; its gradient is averaged with rank 1's.
+    assert ddp_log[0]["loss"] == pytest.approx(single_log[0]["loss"], rel=1e-6)
+    assert ddp_log[0]["grad_norm"] != pytest.approx(single_log[0]["grad_norm"], rel=1e-3)
