@@ -3,8 +3,8 @@
 A viewer here is a simulated browser tab: a websocket client on localhost that speaks viser's protocol,
 decodes every message window the server sends (zstd + msgpack, as the web client does) and counts the scene
 frames it receives (windows that move sphere 1). It does no WebGL rendering, so it measures what the server
-can deliver, not what a browser can draw; on a shared 2-core machine a real browser's rendering competes
-with the world for the same cores.
+can deliver, not what a browser can draw. `--chromium-viewers` adds rows with real headless Chromium tabs on
+the same machine, whose software WebGL competes with the world for the same cores.
 """
 
 from __future__ import annotations
@@ -86,8 +86,7 @@ class SimulatedViewers:
         self._stop = asyncio.Event()
         protocol = f"viser-v{viser.__version__}"
         self._connections = [
-            await websockets.connect(self.url, subprotocols=[protocol], max_size=None)
-            for _ in range(self.count)
+            await websockets.connect(self.url, subprotocols=[protocol], max_size=None) for _ in range(self.count)
         ]
         for connection in self._connections:
             # The web client reports its camera first; viser counts a viewer as connected from then on.
@@ -106,39 +105,68 @@ class SimulatedViewers:
                 self.frames[index] += 1
 
 
-def measure(playground, viewers: int, seconds: float) -> dict:
-    """Steps/s, ms/step, scene frames/s sent and the slowest viewer's received frames/s, over `seconds`."""
+class ChromiumViewers:
+    """`count` tabs of headless Chromium (Debian's `chromium`) showing the viewer: real WebGL (software) load."""
 
-    def counters(sim_viewers):
-        snapshot = playground.runner.snapshot()
-        frames = sim_viewers.frames if sim_viewers else [0]
-        return time.perf_counter(), snapshot.step, playground.loop.frames_sent, list(frames)
+    ARGS = [
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-quic",
+        "--no-first-run",
+        "--disable-background-networking",
+        "--disable-component-update",
+        "--disable-sync",
+    ]
 
-    def run(sim_viewers) -> dict:
-        time.sleep(min(2.0, seconds / 3))  # settle: connection backlog, rate estimate
-        t0, step0, sent0, recv0 = counters(sim_viewers)
-        time.sleep(seconds)
-        t1, step1, sent1, recv1 = counters(sim_viewers)
-        elapsed = t1 - t0
-        return {
-            "viewers": viewers,
-            "steps_per_second": (step1 - step0) / elapsed,
-            "ms_per_step": playground.runner.snapshot().ms_per_step,
-            "scene_hz_sent": (sent1 - sent0) / elapsed,
-            "scene_hz_received_min": min(b - a for a, b in zip(recv0, recv1, strict=True)) / elapsed
-            if viewers
-            else None,
-        }
+    def __init__(self, url: str, count: int = 1, executable: str = "/usr/bin/chromium"):
+        self.url, self.count, self.executable = url, count, executable
+        self.frames = None  # a browser's received frames are not counted
 
-    if viewers == 0:
-        return run(None)
-    with SimulatedViewers(playground.viewer_url, viewers) as sim_viewers:
-        return run(sim_viewers)
+    def __enter__(self) -> ChromiumViewers:
+        from playwright.sync_api import sync_playwright
+
+        self._playwright = sync_playwright().start()
+        self._browser = self._playwright.chromium.launch(executable_path=self.executable, args=self.ARGS)
+        for _ in range(self.count):
+            page = self._browser.new_page(viewport={"width": 1280, "height": 800})
+            page.goto(self.url)
+            page.wait_for_selector("canvas", timeout=60_000)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._browser.close()
+        self._playwright.stop()
+
+
+def measure(playground, viewers, seconds: float) -> dict:
+    """Steps/s, ms/step, scene frames/s sent and (simulated viewers) the slowest one's received frames/s."""
+    runner = playground.runner
+
+    def counters():
+        frames = list(viewers.frames) if viewers is not None and viewers.frames is not None else None
+        return time.perf_counter(), runner.snapshot().step, runner.compute_seconds, playground.loop.frames_sent, frames
+
+    time.sleep(min(3.0, seconds / 3))  # settle: connection backlog, first renders
+    t0, step0, compute0, sent0, received0 = counters()
+    time.sleep(seconds)
+    t1, step1, compute1, sent1, received1 = counters()
+    elapsed, steps = t1 - t0, max(step1 - step0, 1)
+    received = None
+    if received0 is not None:
+        received = min(b - a for a, b in zip(received0, received1, strict=True)) / elapsed
+    return {
+        "steps_per_second": (step1 - step0) / elapsed,
+        "ms_per_step": 1000.0 * (compute1 - compute0) / steps,
+        "scene_hz_sent": (sent1 - sent0) / elapsed,
+        "scene_hz_received_min": received,
+    }
 
 
 def main(
     resolution: int = 32,
     viewers: tuple[int, ...] = (0, 1, 5),
+    chromium_viewers: tuple[int, ...] = (),
     seconds: float = 10.0,
     steps_per_second: float = 30.0,
     scene_hz: float = 25.0,
@@ -151,8 +179,9 @@ def main(
 
     Args:
         resolution: Simulation cells per axis.
-        viewers: Numbers of simulated viewers (websocket clients) to measure with.
-        seconds: Measuring time per row (after a short settling time).
+        viewers: Numbers of simulated viewers (websocket clients that decode all they get) to measure with.
+        chromium_viewers: Numbers of real headless Chromium tabs (software WebGL, same machine) to measure with.
+        seconds: Measuring time per row (after a few seconds to settle).
         steps_per_second: Target sim rate of the world thread (the playground's default is 30).
         scene_hz: Scene update rate of the scene thread.
         task: keep, move or two_objects.
@@ -160,6 +189,8 @@ def main(
         untrained: Use an untrained controller of the same architecture (before pretrained policies exist).
         device: cpu or cuda.
     """
+    import os
+
     import torch
 
     from app.play import Playground, PlaygroundConfig
@@ -171,9 +202,7 @@ def main(
 
         def load_policy(name: str):
             spheres = 2 if name == "two_objects" else 1
-            return (
-                models.RecurrentConvController(models.ControllerConfig(num_spheres=spheres)).to(device).eval()
-            )
+            return models.RecurrentConvController(models.ControllerConfig(num_spheres=spheres)).to(device).eval()
 
     config = PlaygroundConfig(
         viser_port=0,
@@ -189,22 +218,25 @@ def main(
     playground = Playground(config, load_policy=load_policy).start()
     rows = []
     try:
-        for count in viewers:
-            rows.append(measure(playground, count, seconds))
+        for kind, counts, make in (
+            ("simulated", viewers, SimulatedViewers),
+            ("chromium", chromium_viewers, ChromiumViewers),
+        ):
+            for count in counts:
+                if count == 0:
+                    rows.append({"viewers": "none", **measure(playground, None, seconds)})
+                    continue
+                with make(playground.viewer_url, count) as connected:
+                    rows.append({"viewers": f"{count} {kind}", **measure(playground, connected, seconds)})
     finally:
         playground.stop()
-    kind = (
-        "untrained controller (same architecture)"
-        if untrained
-        else f"policy '{playground.runner.policy_name}'"
-    )
+    what = "untrained controller (same architecture)" if untrained else f"policy '{playground.runner.policy_name}'"
     print(
-        f"\nplayground benchmark: {resolution}^3, task {task}, {kind}, target {steps_per_second:g} steps/s, "
-        f"scene loop {scene_hz:g} Hz, {device}, {torch.get_num_threads()} torch threads, {seconds:g} s a row"
+        f"\nplayground benchmark: {resolution}^3, task {task}, {what}, target {steps_per_second:g} steps/s, "
+        f"scene loop {scene_hz:g} Hz, {device}, {torch.get_num_threads()} torch threads, {os.cpu_count()} cores, "
+        f"{seconds:g} s a row"
     )
-    print(
-        "| viewers | sim steps/s | ms/step (policy + sim) | scene frames/s sent | received, slowest viewer |"
-    )
+    print("| viewers | sim steps/s | ms/step (policy + sim) | scene frames/s sent | received, slowest viewer |")
     print("|---|---|---|---|---|")
     for row in rows:
         received = "-" if row["scene_hz_received_min"] is None else f"{row['scene_hz_received_min']:.1f}"

@@ -195,10 +195,11 @@ class PlaygroundGui:
         self._last_status = now
         snapshot = self.runner.snapshot()
         state = "paused" if snapshot.paused else "running"
+        viewers = len(self.server.get_clients())
         status = (
             f"**{state}** · {snapshot.steps_per_second:.1f} steps/s (target "
             f"{snapshot.target_steps_per_second:g}) · {snapshot.ms_per_step:.1f} ms/step · scene "
-            f"{self.loop.measured_hz:.0f} Hz · step {snapshot.step} · {len(self.server.get_clients())} views"
+            f"{self.loop.measured_hz:.0f} Hz · step {snapshot.step} · viewers {viewers}"
         )
         if snapshot.error:
             status += f"\n\n**{snapshot.error}**"

@@ -168,6 +168,7 @@ class Recorder:
         self.slice_field = slice_field
         self.renderer = FrameRenderer(runner.cfg)
         self._lock = threading.Lock()
+        self._tick_lock = threading.Lock()
         self._writer: EpisodeWriter | None = None
         self._name: str | None = None
         self._queue: queue.Queue = queue.Queue(maxsize=120)
@@ -204,26 +205,28 @@ class Recorder:
 
     def scene_tick(self, seconds: float) -> None:
         """Called by the scene loop once a frame: keeps the 3D replay's timing."""
-        writer = self._writer
-        if writer is not None:
-            writer.tick(seconds)
+        with self._tick_lock:  # stop() must not serialize the replay between our check and the tick
+            if self._writer is not None:
+                self._writer.tick(seconds)
 
     def stop(self) -> RecordingInfo:
         with self._lock:
             if self._writer is None:
                 raise RecordingError("not recording")
             self.runner.remove_listener(self._on_step)
+            with self._tick_lock:
+                writer, self._writer = self._writer, None
             self._queue.put(None)
             self._encoder.join()
-            paths = self._writer.close()
+            paths = writer.close()
             info = RecordingInfo(
                 self._name,
                 [p.name for p in paths],
                 sum(p.stat().st_size for p in paths),
-                frames=self._writer.frames,
+                frames=writer.frames,
                 dropped_frames=self._dropped,
             )
-            self._writer, self._name, self._encoder = None, None, None
+            self._name, self._encoder = None, None
             self.last = info
             return info
 

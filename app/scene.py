@@ -148,11 +148,12 @@ class PlaygroundScene:
         for handle in self._markers + self._goals + self._spheres + self._trails:
             handle.remove()
         scene, radius = self.server.scene, self.cfg.sphere_radius
-        self._spheres, self._goals, self._markers, self._trails = [], [], [], []
+        spheres, goals, markers, trails = [], [], [], []
         self._dragging.clear()
+        limits = tuple(zip(GOAL_LOW.tolist(), GOAL_HIGH.tolist(), strict=True))
         for k in range(snapshot.num_spheres):
             color = sphere_color(k)
-            self._spheres.append(
+            spheres.append(
                 scene.add_icosphere(
                     f"/spheres/{k}",
                     radius=radius,
@@ -163,17 +164,15 @@ class PlaygroundScene:
             )
             gizmo = scene.add_transform_controls(
                 f"/goals/{k}",
-                scale=18.0,
+                scale=25.0,
                 disable_rotations=True,
                 position=snapshot.goals[k],
-                translation_limits=tuple(zip(GOAL_LOW.tolist(), GOAL_HIGH.tolist(), strict=True)),
+                translation_limits=limits,
             )
-            self._markers.append(
-                scene.add_icosphere(f"/goals/{k}/marker", radius=2.5, color=color, subdivisions=2)
-            )
+            markers.append(scene.add_icosphere(f"/goals/{k}/marker", radius=2.5, color=color, subdivisions=2))
             gizmo.on_update(self._goal_callback(k))
-            self._goals.append(gizmo)
-            self._trails.append(
+            goals.append(gizmo)
+            trails.append(
                 scene.add_line_segments(
                     f"/trails/{k}",
                     np.zeros((1, 2, 3), dtype=np.float32),
@@ -182,6 +181,7 @@ class PlaygroundScene:
                     visible=False,
                 )
             )
+        self._spheres, self._goals, self._markers, self._trails = spheres, goals, markers, trails
 
     def _goal_callback(self, index: int) -> Callable:
         def on_goal_moved(event: viser.TransformControlsEvent) -> None:

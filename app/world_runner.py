@@ -31,6 +31,7 @@ GOAL_HIGH = np.array([85.0, 85.0, 50.0])
 TWO_OBJECT_GOALS = np.array([[-10.0, 50.0, 20.0], [110.0, 50.0, 20.0]])
 HISTORY_STEPS = 300  # trail length and plot window [steps]: 10 s at the default 30 steps/s
 MAX_STEPS_PER_SECOND = 240.0
+CATCH_UP_STEPS = 3  # a slow step may be made up by up to this many steps back to back, keeping the mean rate
 
 
 class Policy(Protocol):
@@ -149,7 +150,8 @@ class WorldRunner:
         self.device = device
         self._load_policy = load_policy or (lambda name: load_pretrained_policy(name, device=device))
         self._rng = np.random.default_rng(seed)
-        self._lock = threading.RLock()
+        self._lock = threading.RLock()  # held by commands and through each step
+        self._history_lock = threading.Lock()
         self._wake = threading.Condition(self._lock)
         self._listeners: list[Callable[[Snapshot], None]] = []
         self._thread: threading.Thread | None = None
@@ -162,6 +164,7 @@ class WorldRunner:
         self._target_rate = self._validate_rate(steps_per_second)
         self._step_times: collections.deque[float] = collections.deque(maxlen=120)
         self._compute_ms: collections.deque[float] = collections.deque(maxlen=30)
+        self.compute_seconds = 0.0  # total time spent in policy + sim steps (for benchmarks)
         self._history: collections.deque[tuple] = collections.deque(maxlen=HISTORY_STEPS)
         self._task = self._validate_task(task)
         policy_name = policy or DEFAULT_POLICY[task]
@@ -179,11 +182,11 @@ class WorldRunner:
         return self._policy_name
 
     def snapshot(self) -> Snapshot:
-        with self._lock:
-            return self._snapshot_locked()
+        """The latest state, without waiting for a step in progress (views read it at their own rate)."""
+        return self._latest
 
     def history(self) -> History:
-        with self._lock:
+        with self._history_lock:
             rows = list(self._history)
         k = SPHERES_PER_TASK[self._task]
         if not rows:
@@ -214,6 +217,7 @@ class WorldRunner:
         with self._lock:
             array = validate_goals(goals, SPHERES_PER_TASK[self._task])
             self._goals = torch.as_tensor(array[None], dtype=torch.float32, device=self.device)
+            self._publish()
 
     def set_goal(self, index: int, goal) -> None:
         """Move one sphere's goal (what a dragged gizmo does)."""
@@ -247,6 +251,7 @@ class WorldRunner:
             self._wind = array
             wind_tensor = torch.as_tensor(array[None], dtype=self._state.wind.dtype, device=self.device)
             self._state = dataclasses.replace(self._state, wind=wind_tensor)
+            self._publish()
 
     def set_task(self, task: str) -> None:
         """Switch task and reset; picks the task's default policy when the current one cannot drive it."""
@@ -266,6 +271,7 @@ class WorldRunner:
             self._policy_name = name
             self._hidden = self._policy.initial_hidden(1)
             self._generation += 1
+            self._publish()
 
     def pause(self, paused: bool = True) -> None:
         with self._lock:
@@ -273,6 +279,7 @@ class WorldRunner:
             self._pending_steps = 0
             if not paused:
                 self._error = None
+            self._publish()
             self._wake.notify_all()
 
     def request_steps(self, count: int = 1) -> None:
@@ -295,6 +302,7 @@ class WorldRunner:
         rate = self._validate_rate(steps_per_second)
         with self._lock:
             self._target_rate = rate
+            self._publish()
             self._wake.notify_all()
 
     # ------------------------------------------------------------------ stepping
@@ -310,17 +318,18 @@ class WorldRunner:
                 self._state = self._world.step(state, outputs.to(state.positions.dtype))
             now = time.perf_counter()
             self._compute_ms.append(1000.0 * (now - start))
+            self.compute_seconds += now - start
             self._step_times.append(now)
-            snapshot = self._snapshot_locked()
-            self._history.append(
-                (
-                    snapshot.step,
-                    snapshot.positions,
-                    snapshot.distances,
-                    float(snapshot.outputs.mean()),
-                    float(snapshot.outputs.max()),
-                )
+            snapshot = self._publish()
+            row = (
+                snapshot.step,
+                snapshot.positions,
+                snapshot.distances,
+                snapshot.outputs.mean(),
+                snapshot.outputs.max(),
             )
+            with self._history_lock:
+                self._history.append(row)
             listeners = list(self._listeners)
         for listener in listeners:
             listener(snapshot)
@@ -359,6 +368,7 @@ class WorldRunner:
                 with self._lock:
                     self._error = f"stepping stopped: {err}"
                     self._paused = True
+                    self._publish()
                 continue
             if self._paused:
                 next_time = time.perf_counter()
@@ -369,8 +379,8 @@ class WorldRunner:
                 with self._lock:
                     # Wakes early on speed / pause / stop commands; reschedules from now after a speed change.
                     self._wake.wait(delay)
-            elif delay < -period:
-                next_time = time.perf_counter()  # fell behind: no burst of catch-up steps
+            elif delay < -CATCH_UP_STEPS * period:
+                next_time = time.perf_counter()  # far behind: give up the lost time rather than burst
 
     # ------------------------------------------------------------------ internals
     @staticmethod
@@ -429,16 +439,23 @@ class WorldRunner:
             wind=as_tensor(self._wind),
         )
         self._hidden = self._policy.initial_hidden(1)
-        self._history.clear()
+        with self._history_lock:
+            self._history.clear()
         self._step_times.clear()
         self._error = None
         self._generation += 1
+        self._publish()
 
     def _measured_rate(self) -> float:
         times = [t for t in self._step_times if t > time.perf_counter() - 2.0]
         if len(times) < 2:
             return 0.0
         return (len(times) - 1) / (times[-1] - times[0])
+
+    def _publish(self) -> Snapshot:
+        """Make the current state the one readers see (under _lock); a single reference swap for them."""
+        self._latest = self._snapshot_locked()
+        return self._latest
 
     def _snapshot_locked(self) -> Snapshot:
         state = self._state

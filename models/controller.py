@@ -25,7 +25,7 @@ class ControllerConfig:
     num_spheres: int = 1  # K, spheres the policy controls; its input has 7K observation channels
     feature_channels: int = 32  # M_theta, channels of every conv layer
     hidden_channels: int = 16  # M_h, channels of the recurrent hidden state (one vector per emitter tile)
-    depth: int = 3  # residual conv blocks after the stem; stem + 3 blocks see +-4 tiles, past a sphere's footprint
+    depth: int = 3  # residual conv blocks after the stem; with the stem they see +-4 tiles around a pixel
     dropout: float = 0.1  # dropout on the hidden state in training, for generalisation to longer episodes
     residual_scale: float = 0.1  # step size of the hidden update h <- h + s * (tanh(head) - h)
     norm_groups: int = 4  # GroupNorm groups (per-sample normalisation; training batches are small)
@@ -39,8 +39,10 @@ class ControllerConfig:
             (self.depth >= 0, "depth must be >= 0"),
             (0.0 <= self.dropout < 1.0, "dropout must be in [0, 1)"),
             (0.0 < self.residual_scale <= 1.0, "residual_scale must be in (0, 1]"),
-            (self.norm_groups >= 1 and self.feature_channels % self.norm_groups == 0,
-             "feature_channels must be a multiple of norm_groups"),
+            (
+                self.norm_groups >= 1 and self.feature_channels % self.norm_groups == 0,
+                "feature_channels must be a multiple of norm_groups",
+            ),
         ]
         for ok, message in checks:
             if not ok:
@@ -91,8 +93,12 @@ class RecurrentConvController(nn.Module):
         param = self.stem.weight
         g = self.config.scales.grid
         shape = (batch_size, self.config.hidden_channels, g, g)
-        return torch.full(shape, 1.0 / math.sqrt(self.config.hidden_channels),
-                          device=device or param.device, dtype=dtype or param.dtype)
+        return torch.full(
+            shape,
+            1.0 / math.sqrt(self.config.hidden_channels),
+            device=device or param.device,
+            dtype=dtype or param.dtype,
+        )
 
     def forward(
         self, positions: torch.Tensor, velocities: torch.Tensor, goals: torch.Tensor, h: torch.Tensor
@@ -103,15 +109,20 @@ class RecurrentConvController(nn.Module):
         """
         c = self.config
         if positions.dim() != 3 or positions.shape[1] != c.num_spheres:
-            raise ValueError(f"this policy controls {c.num_spheres} sphere(s): positions must be "
-                             f"[B, {c.num_spheres}, 3], got {list(positions.shape)}")
+            raise ValueError(
+                f"this policy controls {c.num_spheres} sphere(s): positions must be "
+                f"[B, {c.num_spheres}, 3], got {list(positions.shape)}"
+            )
         g = c.scales.grid
         if h.shape != (positions.shape[0], c.hidden_channels, g, g):
-            raise ValueError(f"hidden state must be [{positions.shape[0]}, {c.hidden_channels}, {g}, {g}] "
-                             f"(policy.initial_hidden(batch_size)), got {list(h.shape)}")
+            raise ValueError(
+                f"hidden state must be [{positions.shape[0]}, {c.hidden_channels}, {g}, {g}] "
+                f"(policy.initial_hidden(batch_size)), got {list(h.shape)}"
+            )
         param = self.stem.weight
-        maps = observation_maps(*(t.to(param.device, param.dtype) for t in (positions, velocities, goals)),
-                                c.scales)  # [B, 7K, G, G]
+        maps = observation_maps(
+            *(t.to(param.device, param.dtype) for t in (positions, velocities, goals)), c.scales
+        )  # [B, 7K, G, G]
         x = torch.cat([maps, self.hidden_dropout(h)], dim=1)  # [B, 7K + M_h, G, G]
         x = self.stem(self.input_norm(x))  # [B, M_theta, G, G]
         for block in self.blocks:

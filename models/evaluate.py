@@ -35,8 +35,11 @@ def rollout(policy, world: sim.World, episodes, steps: int, progress: bool = Fal
     """Run B episodes for `steps` steps. Returns positions [B, T+1, K, 3] and outputs [B, T, G, G]."""
     dtype, device = world.dtype, world.device
     goals = episodes.goals.to(device, dtype)
-    state = world.reset(positions=episodes.positions.to(device, dtype),
-                        velocities=episodes.velocities.to(device, dtype), wind=episodes.wind.to(device, dtype))
+    state = world.reset(
+        positions=episodes.positions.to(device, dtype),
+        velocities=episodes.velocities.to(device, dtype),
+        wind=episodes.wind.to(device, dtype),
+    )
     h = policy.initial_hidden(world.batch_size)
     positions, outputs = [state.positions], []
     for _ in tqdm(range(steps), disable=not progress, mininterval=5.0, leave=False):
@@ -56,12 +59,24 @@ def plot_figures(out_dir: pathlib.Path, positions, goals, kind: str, title: str,
             style = "-" if k == 0 else "--"
             ax.plot(positions[b, :, k, 0], positions[b, :, k, 1], style, color=colours[b], lw=1)
             ax.plot(positions[b, 0, k, 0], positions[b, 0, k, 1], "o", color=colours[b], ms=3)
-            ax.plot(goals[b, k, 0], goals[b, k, 1], "+", color=colours[b] if kind != "two_objects" else "k",
-                    ms=12, mew=2)
+            ax.plot(
+                goals[b, k, 0],
+                goals[b, k, 1],
+                "+",
+                color=colours[b] if kind != "two_objects" else "k",
+                ms=12,
+                mew=2,
+            )
     low = min(0.0, float(goals[..., :2].min()) - 5)
     high = max(100.0, float(goals[..., :2].max()) + 5)
-    ax.set(xlim=(low, high), ylim=(low, high), xlabel="x", ylabel="y", title=f"{title}: trajectories (xy)",
-           aspect="equal")
+    ax.set(
+        xlim=(low, high),
+        ylim=(low, high),
+        xlabel="x",
+        ylabel="y",
+        title=f"{title}: trajectories (xy)",
+        aspect="equal",
+    )
     ax.axhline(0, color="0.7", lw=0.5), ax.axhline(100, color="0.7", lw=0.5)
     ax.axvline(0, color="0.7", lw=0.5), ax.axvline(100, color="0.7", lw=0.5)
     fig.tight_layout()
@@ -80,7 +95,9 @@ def plot_figures(out_dir: pathlib.Path, positions, goals, kind: str, title: str,
     fig.savefig(out_dir / "deviation.png", dpi=110)
     plt.close(fig)
 
-    histograms = [("final_distance.png", metrics.final_distance(positions, goals).flatten(), "final distance")]
+    histograms = [
+        ("final_distance.png", metrics.final_distance(positions, goals).flatten(), "final distance")
+    ]
     if kind != "keep":
         excess = metrics.path_excess_percent(positions).flatten()
         histograms.append(("path_excess.png", excess[torch.isfinite(excess)], "path excess [%]"))
@@ -131,20 +148,28 @@ def main(
     torch.set_num_threads(threads)
     net = load_pretrained(policy or spec.policy, device=device)
     if net.config.num_spheres != spec.eval.num_spheres:
-        raise ValueError(f"policy '{policy or spec.policy}' controls {net.config.num_spheres} sphere(s), task "
-                         f"'{task}' has {spec.eval.num_spheres}")
+        raise ValueError(
+            f"policy '{policy or spec.policy}' controls {net.config.num_spheres} sphere(s), task "
+            f"'{task}' has {spec.eval.num_spheres}"
+        )
     total = max(steps, long_steps)
     generator = torch.Generator().manual_seed(seed)
     cfg = sim.SimConfig(resolution=resolution, smoke=False)
-    drawn = sample_episodes(spec.eval, episodes, generator, cfg.sphere_radius, cfg.domain_size,
-                            cfg.max_emitter_speed)
+    drawn = sample_episodes(
+        spec.eval, episodes, generator, cfg.sphere_radius, cfg.domain_size, cfg.max_emitter_speed
+    )
     began = time.monotonic()
     positions, outputs = [], []
     for start in tqdm(range(0, episodes, batch_size), disable=not progress, desc=f"eval {task}"):
-        chunk = type(drawn)(*(getattr(drawn, f)[start:start + batch_size]
-                              for f in ("positions", "velocities", "goals", "wind")))
-        world = sim.World(cfg, batch_size=chunk.positions.shape[0], num_spheres=spec.eval.num_spheres,
-                          device=device)
+        chunk = type(drawn)(
+            *(
+                getattr(drawn, f)[start : start + batch_size]
+                for f in ("positions", "velocities", "goals", "wind")
+            )
+        )
+        world = sim.World(
+            cfg, batch_size=chunk.positions.shape[0], num_spheres=spec.eval.num_spheres, device=device
+        )
         p, u = rollout(net, world, chunk, total, progress=progress)
         positions.append(p)
         outputs.append(u)

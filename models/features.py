@@ -30,7 +30,7 @@ class FeatureScales:
     subsamples: int = 8  # sub-samples per tile side for the anti-aliased footprint (8 -> 64 per tile)
     length_scale: float = 50.0  # heights and goal distances are divided by this (domain units)
     speed_scale: float = 0.5  # vertical speed divided by this (units / time) in map 3; spheres move at ~0.1-1
-    velocity_horizon: float = 10.0  # time over which the mask is displaced by the velocity in map 2 (20 steps)
+    velocity_horizon: float = 10.0  # time (20 steps) the mask is displaced by the velocity in map 2
 
     @property
     def tile(self) -> float:

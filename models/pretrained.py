@@ -59,12 +59,16 @@ def load_policy(directory: str | pathlib.Path, device="cpu") -> RecurrentConvCon
     missing = sorted(set(expected) - set(tensors))
     unexpected = sorted(set(tensors) - set(expected))
     if missing or unexpected:
-        raise ValueError(f"{weights_path} does not match the config in {config_path}: "
-                         f"missing tensors {missing}, unexpected tensors {unexpected}")
+        raise ValueError(
+            f"{weights_path} does not match the config in {config_path}: "
+            f"missing tensors {missing}, unexpected tensors {unexpected}"
+        )
     for key, value in expected.items():
         if tensors[key].shape != value.shape:
-            raise ValueError(f"{weights_path} does not match the config in {config_path}: tensor '{key}' has "
-                             f"shape {list(tensors[key].shape)}, the config needs {list(value.shape)}")
+            raise ValueError(
+                f"{weights_path} does not match the config in {config_path}: tensor '{key}' has "
+                f"shape {list(tensors[key].shape)}, the config needs {list(value.shape)}"
+            )
         if not torch.isfinite(tensors[key]).all():
             raise ValueError(f"{weights_path}: tensor '{key}' contains NaN or infinite values")
     policy.load_state_dict(tensors)

@@ -56,11 +56,18 @@ TASKS: dict[str, Task] = {
     t.name: t
     for t in [
         Task("keep", "keep", Scenario(start_table=0.0, start_goal=1.0), "move", GENERAL),
-        Task("keep_wind", "keep", Scenario(start_table=0.0, start_goal=1.0, wind_fraction=0.2), "move", GENERAL),
+        Task(
+            "keep_wind", "keep", Scenario(start_table=0.0, start_goal=1.0, wind_fraction=0.2), "move", GENERAL
+        ),
         Task("move", "move", Scenario(), "move", GENERAL),
         Task("move_wind", "move", Scenario(wind_fraction=0.2), "move", GENERAL),
-        Task("two_objects", "two_objects", Scenario(num_spheres=2, fixed_goals=TWO_GOALS), "two_objects",
-             Scenario(num_spheres=2, fixed_goals=TWO_GOALS, start_table=0.8, start_air=0.2)),
+        Task(
+            "two_objects",
+            "two_objects",
+            Scenario(num_spheres=2, fixed_goals=TWO_GOALS),
+            "two_objects",
+            Scenario(num_spheres=2, fixed_goals=TWO_GOALS, start_table=0.8, start_air=0.2),
+        ),
         Task("energy", "move", Scenario(), "energy", GENERAL, beta=0.02, init_from="move"),
     ]
 }
@@ -105,8 +112,12 @@ def _table_positions(batch, spheres, radius, domain_size, generator) -> torch.Te
 
 
 def sample_episodes(
-    scenario: Scenario, batch_size: int, generator: torch.Generator, sphere_radius: float = 10.0,
-    domain_size: float = 100.0, max_emitter_speed: float = 2.0,
+    scenario: Scenario,
+    batch_size: int,
+    generator: torch.Generator,
+    sphere_radius: float = 10.0,
+    domain_size: float = 100.0,
+    max_emitter_speed: float = 2.0,
 ) -> Episodes:
     """Draw B episodes' initial conditions (float64 on the CPU; move them to the world's dtype/device)."""
     b, k = batch_size, scenario.num_spheres
@@ -117,14 +128,21 @@ def sample_episodes(
     else:
         goals = _uniform((b, k, 3), GOAL_LOW, GOAL_HIGH, generator)
 
-    shares = torch.tensor([scenario.start_table, scenario.start_goal, scenario.start_air], dtype=torch.float64)
+    shares = torch.tensor(
+        [scenario.start_table, scenario.start_goal, scenario.start_air], dtype=torch.float64
+    )
     if (shares < 0).any() or shares.sum() <= 0:
         raise ValueError(f"start shares must be >= 0 and not all zero, got {shares.tolist()}")
     kind = torch.multinomial(shares, b, replacement=True, generator=generator)  # [B]: 0 table, 1 goal, 2 air
 
     table = _table_positions(b, k, sphere_radius, domain_size, generator)
-    air = torch.cat([_uniform((b, k, 2), TABLE_MARGIN + 5, domain_size - TABLE_MARGIN - 5, generator),
-                     _uniform((b, k, 1), *AIR_HEIGHT, generator)], dim=-1)
+    air = torch.cat(
+        [
+            _uniform((b, k, 2), TABLE_MARGIN + 5, domain_size - TABLE_MARGIN - 5, generator),
+            _uniform((b, k, 1), *AIR_HEIGHT, generator),
+        ],
+        dim=-1,
+    )
     if k > 1:  # spheres of one episode in the air could overlap; start them on the table instead
         air = table
     air_velocity = _uniform((b, k, 3), -MAX_START_SPEED, MAX_START_SPEED, generator)

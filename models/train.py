@@ -46,33 +46,38 @@ class TrainConfig:
     min_steps: int = 80  # shortest episode, steps
     max_steps: int = 280  # longest episode, steps (the length is uniform in [min_steps, max_steps])
     backprop_steps: int = 80  # truncated BPTT: gradients flow through the last this many steps
-    lr: float = 3e-4  # Adam learning rate (the paper: stable in [1e-4, 1e-3])
+    lr: float = 5e-4  # Adam learning rate (the paper: stable in [1e-4, 1e-3])
     grad_clip: float = 1.0  # max global gradient norm
     beta: float | None = None  # energy weight; None: the task's (0.001, energy 0.02)
-    episodes: str = "train"  # "train": the task's training mix of starts and winds; "eval": its evaluated ones
+    episodes: str = "train"  # "train": the task's training mix of starts and winds; "eval": its evaluated
     seed: int = 0  # seeds the initial weights and every iteration's episodes
     device: str = "auto"  # "auto" (cuda if available), "cpu", "cuda", "cuda:N"
     threads: int = 1  # torch CPU threads per process (1 measured fastest on the 2-core machine)
     run_dir: str = ""  # checkpoints and logs; "" -> runs/<task>
     checkpoint_minutes: float = 5.0  # wall time between checkpoints (one is also written at the end)
-    resume: bool = False  # continue from run_dir/checkpoint.pt
+    resume: bool = False  # continue from run_dir/checkpoint.pt with its config (see RESUME_OVERRIDES)
     init_from: str | None = "task"  # pretrained policy to start from; "task": the task's (energy: move)
     export: str | None = None  # also save the policy to models/pretrained/<export>/ at every checkpoint
     progress: bool = True  # tqdm progress bar (rank 0)
     controller: ControllerConfig = dataclasses.field(default_factory=ControllerConfig)  # architecture
 
 
-def _episode_loss(policy, world: sim.World, scenario: Scenario, cfg: TrainConfig, beta: float, generator,
-                  device):
+def _episode_loss(
+    policy, world: sim.World, scenario: Scenario, cfg: TrainConfig, beta: float, generator, device
+):
     """Run one batch of episodes; returns (loss, final distance [B, K]) for the backpropagated window."""
     dtype = world.dtype
     simc = world.cfg
-    episodes = sample_episodes(scenario, cfg.batch_size, generator, simc.sphere_radius, simc.domain_size,
-                               simc.max_emitter_speed)
+    episodes = sample_episodes(
+        scenario, cfg.batch_size, generator, simc.sphere_radius, simc.domain_size, simc.max_emitter_speed
+    )
     steps = int(torch.randint(cfg.min_steps, cfg.max_steps + 1, (1,), generator=generator))
     goals = episodes.goals.to(device, dtype)
-    state = world.reset(positions=episodes.positions.to(device, dtype),
-                        velocities=episodes.velocities.to(device, dtype), wind=episodes.wind.to(device, dtype))
+    state = world.reset(
+        positions=episodes.positions.to(device, dtype),
+        velocities=episodes.velocities.to(device, dtype),
+        wind=episodes.wind.to(device, dtype),
+    )
     module = policy.module if hasattr(policy, "module") else policy
     h = module.initial_hidden(cfg.batch_size)  # [B, M_h, G, G]
 
@@ -144,13 +149,42 @@ def _load_checkpoint(path: pathlib.Path) -> dict:
     return data
 
 
+# What a resumed run may change: how long it runs and how it reports; everything else is the checkpoint's.
+RESUME_OVERRIDES = (
+    "iterations",
+    "device",
+    "threads",
+    "run_dir",
+    "checkpoint_minutes",
+    "resume",
+    "export",
+    "progress",
+)
+
+
+def _resumed_config(checkpoint: dict, given: TrainConfig, task: str, path: pathlib.Path) -> TrainConfig:
+    """The checkpoint's TrainConfig, with the command line's RESUME_OVERRIDES."""
+    if checkpoint["task"] != task:
+        raise ValueError(f"checkpoint {path} is for task '{checkpoint['task']}', not '{task}'")
+    saved = dict(checkpoint["train_config"])
+    try:
+        saved["controller"] = ControllerConfig.from_dict(saved["controller"])
+        cfg = TrainConfig(**saved)
+    except (KeyError, TypeError, ValueError) as err:
+        raise ValueError(f"checkpoint {path} holds an invalid training config: {err!r}") from err
+    return dataclasses.replace(cfg, **{name: getattr(given, name) for name in RESUME_OVERRIDES})
+
+
 def _training_log(run_dir: pathlib.Path, start_iteration: int):
     """The JSONL metrics log, dropping any lines past the checkpoint we resume from."""
     log_path = run_dir / "metrics.jsonl"
     kept = []
     if start_iteration > 0 and log_path.exists():
-        kept = [line for line in log_path.read_text().splitlines()
-                if line.strip() and json.loads(line)["iteration"] < start_iteration]
+        kept = [
+            line
+            for line in log_path.read_text().splitlines()
+            if line.strip() and json.loads(line)["iteration"] < start_iteration
+        ]
     log_path.write_text("".join(line + "\n" for line in kept))
     return log_path.open("a")
 
@@ -163,53 +197,55 @@ def _tensorboard(run_dir: pathlib.Path):
     return SummaryWriter(str(run_dir / "tensorboard"))
 
 
-def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPrefixes] = TrainConfig()) -> dict:
+def main(
+    task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPrefixes] = TrainConfig()
+) -> dict:
     """Train a policy for a task (keep, keep_wind, move, move_wind, two_objects, energy).
 
     Returns the last iteration's metrics. Checkpoints go to config.run_dir (default runs/<task>).
     """
-    cfg = config
     spec = get_task(task)
+    run_dir = pathlib.Path(config.run_dir or f"runs/{task}")
+    checkpoint_path = run_dir / "checkpoint.pt"
+    checkpoint = _load_checkpoint(checkpoint_path) if config.resume else None
+    cfg = config if checkpoint is None else _resumed_config(checkpoint, config, task, checkpoint_path)
     if not cfg.min_steps <= cfg.max_steps or cfg.backprop_steps < 1 or cfg.backprop_steps > cfg.min_steps:
         raise ValueError("need 1 <= backprop_steps <= min_steps <= max_steps")
     if cfg.episodes not in ("train", "eval"):
         raise ValueError(f"episodes must be 'train' or 'eval', got '{cfg.episodes}'")
     scenario = spec.train if cfg.episodes == "train" else spec.eval
     if cfg.controller.num_spheres != scenario.num_spheres:
-        cfg = dataclasses.replace(cfg, controller=dataclasses.replace(cfg.controller,
-                                                                      num_spheres=scenario.num_spheres))
+        cfg = dataclasses.replace(
+            cfg, controller=dataclasses.replace(cfg.controller, num_spheres=scenario.num_spheres)
+        )
     rank, world_size = _distributed()
     device = _resolve_device(cfg.device, rank)
     torch.set_num_threads(cfg.threads)
-    run_dir = pathlib.Path(cfg.run_dir or f"runs/{task}")
-    checkpoint_path = run_dir / "checkpoint.pt"
     beta = spec.beta if cfg.beta is None else cfg.beta
 
     torch.manual_seed(cfg.seed)  # identical initial weights on every rank
     policy = RecurrentConvController(cfg.controller)
     init_from = spec.init_from if cfg.init_from == "task" else cfg.init_from
-    if init_from and not cfg.resume:
+    if init_from and checkpoint is None:
         source = pretrained.load_pretrained(init_from)
         if source.config != cfg.controller:
-            raise ValueError(f"--init-from {init_from}: its controller config {source.config} differs from "
-                             f"this run's {cfg.controller}")
+            raise ValueError(
+                f"--init-from {init_from}: its controller config {source.config} differs from "
+                f"this run's {cfg.controller}"
+            )
         policy.load_state_dict(source.state_dict())
     policy.to(device).train()
     optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.lr)
     start = 0
-    if cfg.resume:
-        data = _load_checkpoint(checkpoint_path)
-        saved = ControllerConfig.from_dict(data["train_config"]["controller"])
-        if data["task"] != task or saved != cfg.controller:
-            raise ValueError(f"checkpoint {checkpoint_path} is for task '{data['task']}' with {saved}; "
-                             f"this run is task '{task}' with {cfg.controller}")
-        policy.load_state_dict(data["policy"])
-        optimizer.load_state_dict(data["optimizer"])
-        start = int(data["iteration"])
+    if checkpoint is not None:
+        policy.load_state_dict(checkpoint["policy"])
+        optimizer.load_state_dict(checkpoint["optimizer"])
+        start = int(checkpoint["iteration"])
     model = policy
     if world_size > 1:
-        model = torch.nn.parallel.DistributedDataParallel(policy, device_ids=[device] if device.type == "cuda"
-                                                          else None)
+        model = torch.nn.parallel.DistributedDataParallel(
+            policy, device_ids=[device] if device.type == "cuda" else None
+        )
 
     worlds: dict[int, sim.World] = {}
     generator = torch.Generator()
@@ -217,8 +253,13 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
     if rank == 0:
         run_dir.mkdir(parents=True, exist_ok=True)
         log_file, tb = _training_log(run_dir, start), _tensorboard(run_dir)
-    bar = tqdm(total=cfg.iterations, initial=start, disable=rank != 0 or not cfg.progress, mininterval=5.0,
-               desc=f"train {task}")
+    bar = tqdm(
+        total=cfg.iterations,
+        initial=start,
+        disable=rank != 0 or not cfg.progress,
+        mininterval=5.0,
+        desc=f"train {task}",
+    )
     last_checkpoint = time.monotonic()
     record: dict = {}
     for iteration in range(start, cfg.iterations):
@@ -226,9 +267,12 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
         final_stage = iteration >= cfg.iterations - cfg.final_iterations
         resolution = cfg.final_resolution if final_stage else cfg.resolution
         if resolution not in worlds:
-            worlds[resolution] = sim.World(sim.SimConfig(resolution=resolution, smoke=False),
-                                           batch_size=cfg.batch_size, num_spheres=scenario.num_spheres,
-                                           device=device)
+            worlds[resolution] = sim.World(
+                sim.SimConfig(resolution=resolution, smoke=False),
+                batch_size=cfg.batch_size,
+                num_spheres=scenario.num_spheres,
+                device=device,
+            )
         _seed_iteration(cfg.seed, rank, iteration, generator)
         loss, distance = _episode_loss(model, worlds[resolution], scenario, cfg, beta, generator, device)
         optimizer.zero_grad(set_to_none=True)
@@ -236,9 +280,14 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
         grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)
         optimizer.step()
 
-        record = {"iteration": iteration, "loss": loss.item(), "final_distance": distance.mean().item(),
-                  "grad_norm": grad_norm.item(), "resolution": resolution,
-                  "seconds": round(time.monotonic() - began, 3)}
+        record = {
+            "iteration": iteration,
+            "loss": loss.item(),
+            "final_distance": distance.mean().item(),
+            "grad_norm": grad_norm.item(),
+            "resolution": resolution,
+            "seconds": round(time.monotonic() - began, 3),
+        }
         bar.update(1)
         bar.set_postfix(loss=f"{record['loss']:.1f}", dist=f"{record['final_distance']:.1f}", refresh=False)
         if rank == 0:
@@ -251,10 +300,19 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
             if done or time.monotonic() - last_checkpoint > 60 * cfg.checkpoint_minutes:
                 _save_checkpoint(checkpoint_path, policy, optimizer, iteration + 1, cfg, task)
                 if cfg.export:
-                    pretrained.save_policy(policy, pretrained.PRETRAINED_DIR / cfg.export, {
-                        "task": task, "iterations": iteration + 1, "resolution": resolution,
-                        "batch_size": cfg.batch_size * world_size, "beta": beta, "lr": cfg.lr,
-                        "seed": cfg.seed})
+                    pretrained.save_policy(
+                        policy,
+                        pretrained.PRETRAINED_DIR / cfg.export,
+                        {
+                            "task": task,
+                            "iterations": iteration + 1,
+                            "resolution": resolution,
+                            "batch_size": cfg.batch_size * world_size,
+                            "beta": beta,
+                            "lr": cfg.lr,
+                            "seed": cfg.seed,
+                        },
+                    )
                 last_checkpoint = time.monotonic()
     bar.close()
     if log_file is not None:

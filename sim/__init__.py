@@ -11,4 +11,13 @@ def cell_speed(state: SimState):
     return velocity_at_cells(state.velocity).norm(dim=-1)
 
 
-__all__ = ["SimConfig", "SimParams", "SimState", "World", "cell_speed", "divergence", "step", "velocity_at_cells"]
+__all__ = [
+    "SimConfig",
+    "SimParams",
+    "SimState",
+    "World",
+    "cell_speed",
+    "divergence",
+    "step",
+    "velocity_at_cells",
+]

@@ -22,15 +22,20 @@ import torch
 import torch.nn.functional as F
 
 Pad = Callable[[torch.Tensor, int], torch.Tensor]
+Displacement = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
 
 
 def _interpolate_near(padded: torch.Tensor, displacement: torch.Tensor, dim: int) -> torch.Tensor:
-    """Linear interpolation at index - displacement along ``dim`` of a padded field, |displacement| <= 1."""
+    """Linear interpolation at index - displacement along ``dim`` of a padded field, |displacement| <= 1.
+
+    Written as two fused multiply-adds on the positive and negative parts of the displacement, rather than a
+    ``where`` between the two upwind differences: the same values, several times faster on the CPU.
+    """
     n = padded.shape[dim] - 2
     differences = padded.narrow(dim, 1, n + 1) - padded.narrow(dim, 0, n + 1)  # q_{i} - q_{i-1}, i = 0..n
     behind, ahead = differences.narrow(dim, 0, n), differences.narrow(dim, 1, n)
-    centre = padded.narrow(dim, 1, n)
-    return centre - displacement * torch.where(displacement >= 0, behind, ahead)
+    result = torch.addcmul(padded.narrow(dim, 1, n), displacement.clamp(min=0), behind, value=-1)
+    return result.addcmul_(displacement.clamp(max=0), ahead, value=-1)
 
 
 def _interpolate_far(padded: torch.Tensor, displacement: torch.Tensor, dim: int) -> torch.Tensor:
@@ -46,16 +51,15 @@ def _interpolate_far(padded: torch.Tensor, displacement: torch.Tensor, dim: int)
     return torch.lerp(padded.gather(dim, low), padded.gather(dim, low + 1), fraction)
 
 
-def interpolate_backtrace(padded: torch.Tensor, displacement: torch.Tensor, dim: int) -> torch.Tensor:
-    """The field at index - displacement along ``dim`` (in cells), from a field padded along that dim."""
-    if bool(displacement.detach().abs().max() <= 1):
-        return _interpolate_near(padded, displacement, dim)
-    return _interpolate_far(padded, displacement, dim)
+def within_one_cell(*displacements: Displacement) -> bool:
+    """Whether every backtrace moves at most one cell per axis, so the fast interpolation applies."""
+    return bool(max(d.detach().abs().max() for displacement in displacements for d in displacement) <= 1)
 
 
-def _split_pass(field: torch.Tensor, displacement: torch.Tensor, pad: Pad, order) -> torch.Tensor:
+def _split_pass(field: torch.Tensor, displacement: Displacement, pad: Pad, order, near: bool) -> torch.Tensor:
+    interpolate = _interpolate_near if near else _interpolate_far
     for axis in order:
-        field = interpolate_backtrace(pad(field, axis), displacement[..., axis], axis + 1)
+        field = interpolate(pad(field, axis), displacement[axis], axis + 1)
     return field
 
 
@@ -70,16 +74,26 @@ def local_extrema(field: torch.Tensor, pad: Pad) -> tuple[torch.Tensor, torch.Te
     return low, high
 
 
-def advect(field: torch.Tensor, displacement: torch.Tensor, pad: Pad, scheme: str = "semi_lagrangian") -> torch.Tensor:
-    """Advect ``field`` [B, X, Y, Z] by ``displacement`` [B, X, Y, Z, 3] = u dt / cell_size (cells).
+def advect(
+    field: torch.Tensor,
+    displacement: Displacement,
+    pad: Pad,
+    scheme: str = "semi_lagrangian",
+    near: bool | None = None,
+) -> torch.Tensor:
+    """Advect ``field`` [B, X, Y, Z] by ``displacement``, three [B, X, Y, Z] tensors u_axis dt / cell_size (cells).
 
-    'maccormack' corrects the step by half its round-trip error (the backward pass runs the axes in reverse
-    order) and clamps the result to the local extrema, so it adds no new over- or undershoots.
+    ``near`` says whether every displacement is within one cell (checked when None; a caller advecting several
+    fields checks once with ``within_one_cell``). 'maccormack' corrects the step by half its round-trip error (the
+    backward pass runs the axes in reverse order) and clamps the result to the local extrema, so it adds no new
+    over- or undershoots.
     """
-    forward = _split_pass(field, displacement, pad, (0, 1, 2))
+    if near is None:
+        near = within_one_cell(displacement)
+    forward = _split_pass(field, displacement, pad, (0, 1, 2), near)
     if scheme == "semi_lagrangian":
         return forward
-    backward = _split_pass(forward, -displacement, pad, (2, 1, 0))
+    backward = _split_pass(forward, tuple(-d for d in displacement), pad, (2, 1, 0), near)
     corrected = forward + 0.5 * (field - backward)
     low, high = local_extrema(field, pad)
     return torch.maximum(torch.minimum(corrected, high), low)

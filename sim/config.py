@@ -22,9 +22,10 @@ class SimConfig:
     """Side of the cubic domain [units]. The table is the square z = 0, 0 <= x, y <= domain_size."""
     dt: float = 0.5
     """Time step [time]. The paper's upper limit for stable training."""
-    viscosity: float = 0.1
-    """Kinematic viscosity [units^2 / time], explicit diffusion; 0 leaves only the scheme's numerical diffusion.
-    0.1 gives a jet Reynolds number of about 100 (speed 1.5, inlet 7.5)."""
+    viscosity: float = 0.0
+    """Kinematic viscosity [units^2 / time], explicit diffusion. 0 by default: the semi-Lagrangian scheme's own
+    diffusion, about |u| * cell_size / 2 = 5 units^2 / time for a jet at 32^3, already dwarfs any physical value
+    a jet of Reynolds number ~100 would need (about 0.3), and the explicit term costs 15% of a step."""
     advection: str = "semi_lagrangian"
     """'semi_lagrangian' (first order, robust) or 'maccormack' (second order with a min/max limiter, 2x cost)."""
 
@@ -64,7 +65,10 @@ class SimConfig:
             (self.dt > 0, "dt must be > 0"),
             (self.viscosity >= 0, "viscosity must be >= 0"),
             (self.advection in ADVECTION_SCHEMES, f"advection must be one of {ADVECTION_SCHEMES}"),
-            (isinstance(self.emitter_grid, int) and self.emitter_grid >= 1, "emitter_grid must be an int >= 1"),
+            (
+                isinstance(self.emitter_grid, int) and self.emitter_grid >= 1,
+                "emitter_grid must be an int >= 1",
+            ),
             (0 < self.inlet_fraction <= 1, "inlet_fraction must be in (0, 1]"),
             (self.max_emitter_speed > 0, "max_emitter_speed must be > 0"),
             (0 < self.sphere_radius < self.domain_size / 2, "sphere_radius must be in (0, domain_size / 2)"),

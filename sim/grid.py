@@ -62,14 +62,13 @@ def cells_to_faces(cells: torch.Tensor, axis: int) -> torch.Tensor:
     return 0.5 * (padded.narrow(axis + 1, 0, n - 1) + padded.narrow(axis + 1, 1, n - 1))
 
 
-def velocity_at_faces(centred: list[torch.Tensor], component: torch.Tensor, axis: int) -> torch.Tensor:
-    """All three velocity components at the faces normal to ``axis``, stacked last: [B, *face_shape, 3].
+def velocity_at_faces(centred: list[torch.Tensor], component: torch.Tensor, axis: int) -> list[torch.Tensor]:
+    """All three velocity components at the faces normal to ``axis``: three [B, *face_shape] tensors.
 
     ``centred`` holds the three components already averaged onto the cells; ``component`` is the one along
     ``axis``, which lives on these faces.
     """
-    parts = [component if a == axis else cells_to_faces(centred[a], axis) for a in AXES]
-    return torch.stack(parts, dim=-1)
+    return [component if a == axis else cells_to_faces(centred[a], axis) for a in AXES]
 
 
 def velocity_at_cells(velocity: tuple[torch.Tensor, ...]) -> torch.Tensor:

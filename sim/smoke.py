@@ -31,5 +31,5 @@ def advance(
 ) -> torch.Tensor:
     """One step of smoke [B, N, N, N]: emission, then advection by the cell velocity [B, N, N, N, 3]."""
     emitted = emit(smoke, floor, dt, cell_size)
-    displacement = cell_velocity * (dt / cell_size)
+    displacement = tuple((cell_velocity * (dt / cell_size)).unbind(-1))
     return advect(emitted, displacement, smoke_pad(wind), scheme).clamp(0, 1)

@@ -40,12 +40,14 @@ def volume_fractions(positions: torch.Tensor, axes: list[torch.Tensor], radius: 
     """
     squared = 0
     for a, coords in enumerate(axes):
-        delta = coords.view(*([1, 1] + [-1 if b == a else 1 for b in range(3)])) - positions[
-            ..., a
-        ].view(*positions.shape[:2], 1, 1, 1)
+        delta = coords.view(*([1, 1] + [-1 if b == a else 1 for b in range(3)])) - positions[..., a].view(
+            *positions.shape[:2], 1, 1, 1
+        )
         squared = squared + delta**2
     distance = torch.sqrt(squared + _DISTANCE_EPS)
-    phi = ((radius - distance) / width + 0.5).clamp(0, 1)
+    phi = ((radius / width + 0.5) - distance / width).clamp(0, 1)
+    if positions.shape[1] < 2:
+        return phi
     total = phi.sum(dim=1, keepdim=True)
     return phi / total.clamp(min=1)
 
@@ -90,7 +92,7 @@ def sphere_collisions(positions: torch.Tensor, velocities: torch.Tensor, radius:
         delta = positions[:, None, :, :] - positions[:, :, None, :]  # [B, K, K, 3]: from k to l
         distance = torch.sqrt((delta**2).sum(-1) + _DISTANCE_EPS)  # [B, K, K]
         normal = delta / distance[..., None]
-        overlap = ((2 * radius - distance).clamp(min=0) * off_diagonal)  # [B, K, K]
+        overlap = (2 * radius - distance).clamp(min=0) * off_diagonal  # [B, K, K]
         positions = positions - 0.5 * (overlap[..., None] * normal).sum(dim=2)
         relative = velocities[:, None, :, :] - velocities[:, :, None, :]
         approach = ((relative * normal).sum(-1)).clamp(max=0) * (overlap > 0)  # [B, K, K], <= 0

@@ -21,15 +21,21 @@ def inflow_pad(wind: torch.Tensor, inflow_value: torch.Tensor):
     that end, and a copy of the boundary layer elsewhere; along z both ends copy.
     """
     value = inflow_value.view(-1, 1, 1, 1)
+    # Blend weights rather than torch.where, which is slow on the CPU: 1 where the wind blows in, else 0.
+    blowing_in = [
+        ((wind[:, a] > 0).to(wind.dtype).view(-1, 1, 1, 1), (wind[:, a] < 0).to(wind.dtype).view(-1, 1, 1, 1))
+        for a in range(2)
+    ]
+    calm = not bool(wind.any())
 
     def pad(field: torch.Tensor, axis: int) -> torch.Tensor:
         dim = axis + 1
         first = field.narrow(dim, 0, 1)
         last = field.narrow(dim, field.shape[dim] - 1, 1)
-        if axis < 2:
-            blowing = wind[:, axis].view(-1, 1, 1, 1)
-            first = torch.where(blowing > 0, value.expand_as(first), first)
-            last = torch.where(blowing < 0, value.expand_as(last), last)
+        if axis < 2 and not calm:
+            low, high = blowing_in[axis]
+            first = first + low * (value - first)
+            last = last + high * (value - last)
         return torch.cat([first, field, last], dim=dim)
 
     return pad

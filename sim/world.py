@@ -1,14 +1,14 @@
 """One simulation step as a chain of pure calls, and ``World``, which checks inputs and holds the static parts.
 
-    step(params, state, outputs) -> state:
-        advect the velocity by itself          (sim.advection, boundary ghosts from sim.wind)
-        diffuse it (viscosity)                 (sim.grid.laplacian)
-        blend it toward the spheres            (sim.spheres)
-        impose the emitters on the floor       (sim.emitters)
-        project it divergence-free             (sim.pressure)
-        move the spheres: pressure + gravity   (sim.spheres)
-        resolve floor and sphere contacts      (sim.spheres)
-        advance the smoke                      (sim.smoke)
+step(params, state, outputs) -> state:
+    advect the velocity by itself          (sim.advection, boundary ghosts from sim.wind)
+    diffuse it (viscosity)                 (sim.grid.laplacian)
+    blend it toward the spheres            (sim.spheres)
+    impose the emitters on the floor       (sim.emitters)
+    project it divergence-free             (sim.pressure)
+    move the spheres: pressure + gravity   (sim.spheres)
+    resolve floor and sphere contacts      (sim.spheres)
+    advance the smoke                      (sim.smoke)
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import dataclasses
 import torch
 
 from sim import emitters, smoke, spheres
-from sim.advection import advect
+from sim.advection import advect, within_one_cell
 from sim.config import SimConfig
 from sim.grid import laplacian, to_cells, velocity_at_cells, velocity_at_faces
 from sim.pressure import PressureSolver, project
@@ -48,20 +48,22 @@ class SimParams:
             cfg=cfg,
             solver=PressureSolver.create(cfg.resolution, cfg.cell_size, device, dtype),
             coverage=emitters.inlet_coverage(cfg, device, dtype),
-            face_axes=tuple(
-                spheres.face_axes(cfg.resolution, cfg.cell_size, a, device, dtype) for a in range(3)
-            ),
+            face_axes=tuple(spheres.face_axes(cfg.resolution, cfg.cell_size, a, device, dtype) for a in range(3)),
         )
 
 
 def self_advect(velocity, wind: torch.Tensor, cfg: SimConfig):
     """Advect each velocity component along the flow, the upwind sides' ghosts bringing in the wind."""
     centred = [to_cells(component, axis) for axis, component in enumerate(velocity)]
-    advected = []
-    for axis, component in enumerate(velocity):
-        displacement = velocity_at_faces(centred, component, axis) * (cfg.dt / cfg.cell_size)
-        advected.append(advect(component, displacement, component_pad(wind, axis), cfg.advection))
-    return tuple(advected)
+    scale = cfg.dt / cfg.cell_size
+    displacements = [
+        tuple(v * scale for v in velocity_at_faces(centred, component, axis)) for axis, component in enumerate(velocity)
+    ]
+    near = within_one_cell(*displacements)
+    return tuple(
+        advect(component, displacement, component_pad(wind, axis), cfg.advection, near)
+        for axis, (component, displacement) in enumerate(zip(velocity, displacements))
+    )
 
 
 def diffuse(velocity, cfg: SimConfig):
@@ -78,9 +80,7 @@ def step(params: SimParams, state: SimState, outputs: torch.Tensor) -> SimState:
     velocity = diffuse(velocity, cfg)
 
     width = cfg.soft_width * cfg.cell_size
-    phis = [
-        spheres.volume_fractions(state.positions, params.face_axes[a], cfg.sphere_radius, width) for a in range(3)
-    ]
+    phis = [spheres.volume_fractions(state.positions, params.face_axes[a], cfg.sphere_radius, width) for a in range(3)]
     velocity = tuple(
         spheres.blend_velocity(v, phi, state.velocities[..., a]) for a, (v, phi) in enumerate(zip(velocity, phis))
     )
@@ -97,12 +97,20 @@ def step(params: SimParams, state: SimState, outputs: torch.Tensor) -> SimState:
     marker = state.smoke
     if cfg.smoke:
         if cfg.smoke_gradients:
-            marker = smoke.advance(marker, velocity_at_cells(velocity), floor, state.wind, cfg.dt, cfg.cell_size,
-                                   cfg.advection)
+            marker = smoke.advance(
+                marker, velocity_at_cells(velocity), floor, state.wind, cfg.dt, cfg.cell_size, cfg.advection
+            )
         else:
             with torch.no_grad():
-                marker = smoke.advance(marker, velocity_at_cells(velocity).detach(), floor.detach(), state.wind,
-                                       cfg.dt, cfg.cell_size, cfg.advection)
+                marker = smoke.advance(
+                    marker,
+                    velocity_at_cells(velocity).detach(),
+                    floor.detach(),
+                    state.wind,
+                    cfg.dt,
+                    cfg.cell_size,
+                    cfg.advection,
+                )
 
     vx, vy, vz = velocity
     return SimState(
@@ -165,7 +173,9 @@ class World:
             try:
                 value = torch.as_tensor(value, dtype=self.dtype)
             except (TypeError, ValueError, RuntimeError) as error:
-                raise ValueError(f"{name} must be a tensor of shape {list(shape)}, got {type(value).__name__}") from error
+                raise ValueError(
+                    f"{name} must be a tensor of shape {list(shape)}, got {type(value).__name__}"
+                ) from error
         if tuple(value.shape) != shape:
             raise ValueError(f"{name} must have shape {list(shape)}, got {list(value.shape)}")
         if value.is_floating_point() and not bool(torch.isfinite(value).all()):
@@ -206,8 +216,7 @@ class World:
         speed = float(wind.norm(dim=-1).max())
         if speed > self.cfg.max_wind_speed * (1 + 1e-6):
             raise ValueError(
-                f"wind speed {speed:.4g} exceeds the maximum {self.cfg.max_wind_speed:.4g} "
-                f"(20% of max_emitter_speed)"
+                f"wind speed {speed:.4g} exceeds the maximum {self.cfg.max_wind_speed:.4g} (20% of max_emitter_speed)"
             )
         return wind
 

@@ -90,8 +90,8 @@ def test_viewer_connects_drags_a_goal_and_leaves(playground):
 
 def test_task_change_rebuilds_the_spheres(playground):
     playground.runner.set_task("two_objects")
-    assert wait_for(lambda: len(playground.scene._spheres) == 2)
-    assert len(playground.scene._goals) == 2
+    scene = playground.scene
+    assert wait_for(lambda: len(scene._spheres) == 2 and len(scene._goals) == 2 and len(scene._trails) == 2)
     playground.scene.slice_settings.horizontal_visible = True
     playground.scene.slice_settings.field = "speed"
     sent = playground.loop.frames_sent

@@ -50,10 +50,14 @@ def test_velocity_map_changes_sign_with_velocity():
         velocity[axis] = -0.4
         backward = maps_for([40.0, 55.0, 30.0], velocity)[VELOCITY_MAP]
         # The first moment of the map along the moving axis points the way the sphere moves.
-        moment = lambda m: (m.sum(dim=1 - axis) * centres).sum()  # noqa: E731
-        assert moment(forward) > 0 > moment(backward)
+        assert moment(forward, axis, centres) > 0 > moment(backward, axis, centres)
         assert forward.abs().max() > 0.1
         assert torch.corrcoef(torch.stack([forward.flatten(), backward.flatten()]))[0, 1] < -0.5
+
+
+def moment(velocity_map, axis, centres):
+    """First moment of a map along one axis."""
+    return (velocity_map.sum(dim=1 - axis) * centres).sum()
 
 
 def test_height_vertical_velocity_and_goal_maps():

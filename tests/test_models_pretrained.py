@@ -47,7 +47,10 @@ def test_mismatched_config_names_the_tensor(saved):
     data = json.loads((path / CONFIG_FILE).read_text())
     data["controller"]["hidden_channels"] = 16  # the weights were saved with 8
     (path / CONFIG_FILE).write_text(json.dumps(data))
-    with pytest.raises(ValueError, match=r"does not match.*tensor 'input_norm.weight' has shape \[15\], the config needs \[23\]"):
+    with pytest.raises(
+        ValueError,
+        match=r"does not match.*tensor 'input_norm.weight' has shape \[15\], the config needs \[23\]",
+    ):
         models.load_pretrained(str(path))
     data["controller"]["hidden_channels"], data["controller"]["depth"] = 8, 5
     (path / CONFIG_FILE).write_text(json.dumps(data))
@@ -64,5 +67,7 @@ def test_shipped_policies_load_and_are_small():
     for name in available():
         policy = models.load_pretrained(name)
         assert (PRETRAINED_DIR / name / WEIGHTS_FILE).stat().st_size < 1_000_000
-        outputs, _ = policy(*(torch.full((1, policy.config.num_spheres, 3), 40.0),) * 3, policy.initial_hidden(1))
+        outputs, _ = policy(
+            *(torch.full((1, policy.config.num_spheres, 3), 40.0),) * 3, policy.initial_hidden(1)
+        )
         assert outputs.shape == (1, 8, 8)

@@ -15,8 +15,9 @@ from models.controller import RecurrentConvController
 from models.tasks import get_task
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-TINY = dict(resolution=8, min_steps=12, max_steps=20, backprop_steps=12, batch_size=2, progress=False,
-            init_from=None)
+TINY = dict(
+    resolution=8, min_steps=12, max_steps=20, backprop_steps=12, batch_size=2, progress=False, init_from=None
+)
 
 
 def read_log(run_dir):
@@ -34,8 +35,19 @@ def held_out_loss(policy, seed=99):
 
 
 def test_training_at_16_lowers_the_loss(tmp_path):
-    config = train.TrainConfig(iterations=8, resolution=16, min_steps=30, max_steps=30, backprop_steps=30,
-                               batch_size=2, lr=3e-3, episodes="eval", progress=False, init_from=None, run_dir=str(tmp_path))
+    config = train.TrainConfig(
+        iterations=8,
+        resolution=16,
+        min_steps=30,
+        max_steps=30,
+        backprop_steps=30,
+        batch_size=2,
+        lr=3e-3,
+        episodes="eval",
+        progress=False,
+        init_from=None,
+        run_dir=str(tmp_path),
+    )
     train.main(task="keep", config=config)
     torch.manual_seed(config.seed)
     untrained = RecurrentConvController(config.controller)
@@ -50,7 +62,9 @@ def test_resume_continues_exactly(tmp_path):
     straight, split = tmp_path / "straight", tmp_path / "split"
     train.main("move", train.TrainConfig(iterations=3, run_dir=str(straight), **TINY))
     train.main("move", train.TrainConfig(iterations=2, run_dir=str(split), **TINY))
-    train.main("move", train.TrainConfig(iterations=3, run_dir=str(split), resume=True, **TINY))
+    # A resumed run takes its settings from the checkpoint, not from these (different) flags.
+    changed = {**TINY, "batch_size": 1, "lr": 0.1}
+    train.main("move", train.TrainConfig(iterations=3, run_dir=str(split), resume=True, **changed))
     a = torch.load(straight / "checkpoint.pt", weights_only=True)
     b = torch.load(split / "checkpoint.pt", weights_only=True)
     assert a["iteration"] == b["iteration"] == 3
@@ -67,11 +81,40 @@ def test_resume_rejects_a_corrupt_checkpoint(tmp_path):
 
 def test_ddp_over_two_gloo_processes(tmp_path):
     ddp, single = tmp_path / "ddp", tmp_path / "single"
-    tiny = ["--resolution", "8", "--min-steps", "12", "--max-steps", "20", "--backprop-steps", "12",
-            "--batch-size", "2", "--no-progress", "--init-from", "None"]
+    tiny = [
+        "--resolution",
+        "8",
+        "--min-steps",
+        "12",
+        "--max-steps",
+        "20",
+        "--backprop-steps",
+        "12",
+        "--batch-size",
+        "2",
+        "--no-progress",
+        "--init-from",
+        "None",
+    ]
     env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1")
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", "29517",
-           "-m", "models.train", "--task", "move", "--iterations", "2", "--run-dir", str(ddp), *tiny]
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--nproc-per-node",
+        "2",
+        "--master-port",
+        "29517",
+        "-m",
+        "models.train",
+        "--task",
+        "move",
+        "--iterations",
+        "2",
+        "--run-dir",
+        str(ddp),
+        *tiny,
+    ]
     done = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=240)
     assert done.returncode == 0, done.stderr[-3000:]
     train.main("move", train.TrainConfig(iterations=2, run_dir=str(single), **TINY))

@@ -12,8 +12,16 @@ def test_defaults_are_the_papers_scene():
 
 @pytest.mark.parametrize(
     "field, value",
-    [("resolution", 2), ("dt", 0.0), ("viscosity", -1.0), ("advection", "upwind"), ("inlet_fraction", 1.5),
-     ("sphere_radius", 60.0), ("max_emitter_speed", 0.0), ("viscosity", 100.0)],
+    [
+        ("resolution", 2),
+        ("dt", 0.0),
+        ("viscosity", -1.0),
+        ("advection", "upwind"),
+        ("inlet_fraction", 1.5),
+        ("sphere_radius", 60.0),
+        ("max_emitter_speed", 0.0),
+        ("viscosity", 100.0),
+    ],
 )
 def test_bad_config_is_a_clear_error(field, value):
     with pytest.raises(ValueError, match="SimConfig"):

@@ -1,5 +1,4 @@
 import torch
-
 from helpers import at, pattern, run, world
 
 

@@ -2,8 +2,8 @@ import math
 
 import pytest
 import torch
-
 from helpers import UNDER_CENTRE, at, pattern, run, world
+
 from sim.spheres import face_axes, floor_contact, sphere_collisions, volume_fractions
 
 
@@ -60,8 +60,9 @@ def test_half_output_holds_a_sphere_hovering():
 
 def test_symmetric_pattern_under_a_centred_sphere_gives_no_drift():
     w = world(resolution=16, dtype=torch.float64)
-    _, trajectory = run(w, w.reset(at(50, 50, 20, dtype=torch.float64)), pattern(UNDER_CENTRE, 0.7,
-                                                                                    dtype=torch.float64), 150)
+    _, trajectory = run(
+        w, w.reset(at(50, 50, 20, dtype=torch.float64)), pattern(UNDER_CENTRE, 0.7, dtype=torch.float64), 150
+    )
     assert (trajectory[0, :, 0, :2] - 50).abs().max() < 1e-8
 
 

@@ -1,6 +1,6 @@
 import torch
-
 from helpers import at, pattern, run, world
+
 from sim.grid import divergence
 
 

@@ -2,9 +2,9 @@ import dataclasses
 
 import pytest
 import torch
+from helpers import UNDER_CENTRE, at, pattern, run, world
 
 import sim
-from helpers import UNDER_CENTRE, at, pattern, run, world
 from sim import emitters
 
 

@@ -1,0 +1,45 @@
+"""The ``fluid-streams`` command: one entry point, a sub-command per tool.
+
+fluid-streams bench | train | eval | play | record | bench-play  [options]   (--help on each)
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+import tyro
+
+# Imported on demand so that `fluid-streams bench` need not load viser, nor `play` the training code.
+COMMANDS = {
+    "bench": ("sim.bench", "benchmark the simulator (ms/step, memory, throughput)"),
+    "train": ("models.train", "train a controller through the simulator"),
+    "eval": ("models.evaluate", "evaluate a policy on a task: metrics.json and figures"),
+    "play": ("app.play", "start the browser playground (viser + JSON API)"),
+    "record": ("app.record", "record an episode to MP4 without a browser"),
+    "bench-play": ("app.bench", "benchmark the playground's step and scene rates"),
+}
+
+
+def usage() -> str:
+    lines = ["usage: fluid-streams COMMAND [options]", "", "commands:"]
+    lines += [f"  {name:<11} {summary}" for name, (_, summary) in COMMANDS.items()]
+    lines += ["", "Run `fluid-streams COMMAND --help` for a command's options."]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+    argv = sys.argv[1:] if argv is None else argv
+    if not argv or argv[0] in ("-h", "--help"):
+        print(usage())
+        return
+    name, rest = argv[0], argv[1:]
+    if name not in COMMANDS:
+        print(f"fluid-streams: unknown command {name!r}\n\n{usage()}", file=sys.stderr)
+        raise SystemExit(2)
+    module = importlib.import_module(COMMANDS[name][0])
+    tyro.cli(module.main, args=rest, prog=f"fluid-streams {name}")
+
+
+if __name__ == "__main__":
+    main()

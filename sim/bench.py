@@ -1,0 +1,141 @@
+"""Benchmark of the simulator: ``fluid-streams bench`` (or ``python -m sim.bench``). Not a test.
+
+For each resolution: forward ms/step (B = 1, K = 1), forward+backward ms/step over an 80-step window, memory kept
+for backpropagation per step, and batched forward throughput in episode-steps/s at B = 16, each at every thread
+count asked for; prints a table and writes JSON.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import time
+from pathlib import Path
+
+import torch
+
+from sim.config import SimConfig
+from sim.world import World
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def _start(world: World, warmup_steps: int = 20):
+    B = world.batch_size
+    positions = torch.tensor([50.0, 50.0, 25.0]).expand(B, 1, 3)
+    outputs = torch.full((B, world.cfg.emitter_grid, world.cfg.emitter_grid), 0.6, device=world.device)
+    state = world.reset(positions)
+    with torch.no_grad():
+        for _ in range(warmup_steps):  # a developed flow, not the trivial one at rest
+            state = world.step(state, outputs)
+    return state, outputs
+
+
+def forward_ms(world: World, steps: int) -> float:
+    state, outputs = _start(world)
+    _sync(world.device)
+    start = time.perf_counter()
+    with torch.no_grad():
+        for _ in range(steps):
+            state = world.step(state, outputs)
+    _sync(world.device)
+    return (time.perf_counter() - start) / steps * 1e3
+
+
+def backward_window(world: World, window: int) -> tuple[float, float]:
+    """Forward+backward ms/step over ``window`` steps, and MB of tensors saved for backward per step."""
+    state, outputs = _start(world)
+    outputs = outputs.clone().requires_grad_()
+    saved: dict[tuple[int, int], int] = {}
+
+    def pack(tensor):
+        storage = tensor.untyped_storage()
+        saved[(storage.data_ptr(), storage.nbytes())] = storage.nbytes()
+        return tensor
+
+    _sync(world.device)
+    start = time.perf_counter()
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda tensor: tensor):
+        for _ in range(window):
+            state = world.step(state, outputs)
+    loss = (state.positions - 50).square().sum()
+    loss.backward()
+    _sync(world.device)
+    elapsed = (time.perf_counter() - start) / window * 1e3
+    return elapsed, sum(saved.values()) / window / 2**20
+
+
+def run(resolution: int, threads: int, device: str, steps: int, window: int, batch: int) -> dict:
+    torch.set_num_threads(threads)
+    cfg = SimConfig(resolution=resolution, smoke=False)  # the configuration training uses
+    single = World(cfg, batch_size=1, num_spheres=1, device=device)
+    forward = forward_ms(single, steps)
+    backward, memory = backward_window(single, window)
+    batched = World(cfg, batch_size=batch, num_spheres=1, device=device)
+    throughput = batch / forward_ms(batched, max(steps // 4, 5)) * 1e3
+    return {
+        "resolution": resolution,
+        "threads": threads,
+        "device": device,
+        "forward_ms_per_step": round(forward, 3),
+        "forward_backward_ms_per_step": round(backward, 3),
+        "saved_mb_per_step": round(memory, 3),
+        f"batch{batch}_episode_steps_per_s": round(throughput, 1),
+    }
+
+
+def main(
+    resolutions: tuple[int, ...] = (16, 32, 64),
+    threads: tuple[int, ...] = (1, 2),
+    device: str = "cpu",
+    steps: int = 100,
+    window: int = 80,
+    batch: int = 16,
+    out: Path = Path("bench.json"),
+) -> list[dict]:
+    """Measure the simulator and write a JSON report.
+
+    Args:
+        resolutions: grid sizes to measure.
+        threads: torch intra-op thread counts to try (the best one per resolution is reported).
+        device: 'cpu' or 'cuda'.
+        steps: forward steps timed per measurement.
+        window: backpropagation window (training uses 80).
+        batch: batch size of the throughput measurement.
+        out: JSON file to write.
+    """
+    rows = [run(n, t, device, steps, window, batch) for n in resolutions for t in threads]
+    header = f"{'N':>4} {'thr':>3} {'fwd ms':>8} {'fwd+bwd ms':>11} {'MB/step':>8} {f'B={batch} steps/s':>14}"
+    print(header)
+    for row in rows:
+        print(
+            f"{row['resolution']:>4} {row['threads']:>3} {row['forward_ms_per_step']:>8.2f} "
+            f"{row['forward_backward_ms_per_step']:>11.2f} {row['saved_mb_per_step']:>8.2f} "
+            f"{row[f'batch{batch}_episode_steps_per_s']:>14.1f}"
+        )
+    best = {
+        n: min((r for r in rows if r["resolution"] == n), key=lambda r: r["forward_backward_ms_per_step"])["threads"]
+        for n in resolutions
+    }
+    print("best thread count (by forward+backward):", best)
+    report = {
+        "machine": {
+            "cpu_count": torch.get_num_threads(),
+            "platform": platform.platform(),
+            "torch": torch.__version__,
+        },
+        "rows": rows,
+        "best_threads": best,
+    }
+    out.write_text(json.dumps(report, indent=2))
+    print(f"wrote {out}")
+    return rows
+
+
+if __name__ == "__main__":
+    import tyro
+
+    tyro.cli(main)

@@ -1,0 +1,31 @@
+"""With the pretrained move policy in the loop, a goal set through the JSON API is reached within the steps
+a user would wait for (skipped, saying why, while no pretrained move policy is shipped)."""
+
+import pytest
+from fastapi.testclient import TestClient
+
+import sim
+from app.api import create_app
+from app.recording import RecordingStore
+from app.world_runner import WorldRunner, available_policies
+
+RESOLUTION = 16  # the controller sees only the spheres, so a 32^3 policy drives a 16^3 world too
+STEPS = 300  # 10 s at the playground's 30 steps/s
+TOLERANCE = 5.0  # the paper's "within 5 units"
+
+
+@pytest.mark.skipif(
+    "move" not in available_policies(), reason="no pretrained 'move' policy in models/pretrained"
+)
+@pytest.mark.parametrize("goal", [(30.0, 65.0, 30.0), (70.0, 35.0, 20.0)])
+def test_goal_set_through_the_api_is_reached(tmp_path, goal):
+    runner = WorldRunner(
+        sim.SimConfig(resolution=RESOLUTION, smoke=False), task="move", policy="move", seed=5
+    )
+    client = TestClient(create_app(runner, RecordingStore(tmp_path)))
+    assert client.put("/api/goals", json={"goals": [goal]}).status_code == 200
+    distances = [runner.step_once().distances[0] for _ in range(STEPS)]
+    final = client.get("/api/state").json()["distances"][0]
+    assert final < TOLERANCE, (
+        f"sphere {final:.1f} units from goal {goal} after {STEPS} steps (closest {min(distances):.1f})"
+    )

@@ -1,0 +1,68 @@
+import json
+
+import pytest
+import torch
+
+import models
+from models import evaluate
+
+
+@pytest.fixture(scope="module")
+def policy_dir(tmp_path_factory):
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("policy") / "random"
+    models.save_policy(models.RecurrentConvController(models.ControllerConfig()), path)
+    return str(path)
+
+
+def run(policy_dir, out, **kw):
+    args = dict(
+        task="move",
+        episodes=4,
+        steps=10,
+        long_steps=20,
+        policy=policy_dir,
+        resolution=8,
+        batch_size=3,
+        out_dir=str(out),
+        progress=False,
+    )
+    return evaluate.main(**{**args, **kw})
+
+
+def test_writes_metrics_and_figures(policy_dir, tmp_path):
+    result = run(policy_dir, tmp_path)
+    saved = json.loads((tmp_path / "metrics.json").read_text())
+    assert saved == result
+    assert saved["steps_10"]["episodes"] == 4 and saved["steps_20"]["steps"] == 20
+    assert 0 < saved["steps_10"]["emitted_volume_mean"] < 1
+    for name in ("trajectories", "deviation", "final_distance", "path_excess"):
+        assert (tmp_path / f"{name}.png").stat().st_size > 1000
+
+
+def test_short_metrics_are_the_prefix_of_the_long_episodes(policy_dir, tmp_path):
+    long = run(policy_dir, tmp_path / "a")
+    short = run(policy_dir, tmp_path / "b", long_steps=0, batch_size=4)
+    assert "steps_20" not in short
+    assert flat(short["steps_10"]) == pytest.approx(flat(long["steps_10"]), rel=1e-5)
+
+
+def flat(summary: dict) -> dict:
+    """One level of keys, so pytest.approx can compare nested metrics."""
+    out = {}
+    for key, value in summary.items():
+        for sub, number in value.items() if isinstance(value, dict) else [("", value)]:
+            out[f"{key}.{sub}"] = number
+    return out
+
+
+def test_two_objects_and_keep_metrics(policy_dir, tmp_path):
+    keep = run(policy_dir, tmp_path / "keep", task="keep", long_steps=0)
+    assert "within_5_every_step" in keep["steps_10"]
+    torch.manual_seed(0)
+    two = tmp_path / "two"
+    models.save_policy(models.RecurrentConvController(models.ControllerConfig(num_spheres=2)), two)
+    result = run(str(two), tmp_path / "t", task="two_objects", long_steps=0)
+    assert 0 <= result["steps_10"]["on_their_sides"] <= 1
+    with pytest.raises(ValueError, match="controls 1 sphere"):
+        run(policy_dir, tmp_path / "x", task="two_objects")
