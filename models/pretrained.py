@@ -84,11 +84,8 @@ def available() -> list[str]:
 
 def load_pretrained(name: str, device="cpu") -> RecurrentConvController:
     """A shipped policy by name ("move", "two_objects", "energy"), or a policy directory by path."""
-    path = pathlib.Path(name)
-    if not path.is_dir():
-        if "/" in name or name in ("", ".", ".."):
-            raise ValueError(f"no policy directory {name}")
-        path = PRETRAINED_DIR / name
-        if not path.is_dir():
-            raise ValueError(f"no pretrained policy '{name}'; available: {available()}")
-    return load_policy(path, device=device)
+    if name in available():
+        return load_policy(PRETRAINED_DIR / name, device=device)
+    if "/" in name and pathlib.Path(name).is_dir():
+        return load_policy(name, device=device)
+    raise ValueError(f"no pretrained policy '{name}'; available: {available()} (or give a directory path)")
