@@ -2,12 +2,16 @@
 
 For each resolution: forward ms/step (B = 1, K = 1), forward+backward ms/step over an 80-step window, memory kept
 for backpropagation per step, and batched forward throughput in episode-steps/s at B = 16, each at every thread
-count asked for; prints a table and writes JSON.
+count asked for; the window is measured twice, storing every step's intermediates and recomputing them
+(``sim.rollout``'s ``recompute``). Memory per step is the growth of the process's resident memory over the
+forward pass of the window, divided by its length. Prints a table and writes JSON.
 """
 
 from __future__ import annotations
 
+import gc
 import json
+import os
 import platform
 import time
 from pathlib import Path
@@ -15,6 +19,7 @@ from pathlib import Path
 import torch
 
 from sim.config import SimConfig
+from sim.rollout import advance
 from sim.world import World
 
 
@@ -45,27 +50,34 @@ def forward_ms(world: World, steps: int) -> float:
     return (time.perf_counter() - start) / steps * 1e3
 
 
-def backward_window(world: World, window: int) -> tuple[float, float]:
-    """Forward+backward ms/step over ``window`` steps, and MB of tensors saved for backward per step."""
+def _resident_mb() -> float:
+    with open("/proc/self/statm") as statm:
+        return int(statm.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def _memory_mb(device: torch.device) -> float:
+    if device.type == "cuda":
+        return torch.cuda.memory_allocated(device) / 2**20
+    return _resident_mb()
+
+
+def backward_window(world: World, window: int, recompute: bool) -> tuple[float, float]:
+    """Forward+backward ms/step over ``window`` steps, and MB kept for the backward pass per step."""
     state, outputs = _start(world)
     outputs = outputs.clone().requires_grad_()
-    saved: dict[tuple[int, int], int] = {}
-
-    def pack(tensor):
-        storage = tensor.untyped_storage()
-        saved[(storage.data_ptr(), storage.nbytes())] = storage.nbytes()
-        return tensor
-
+    gc.collect()
     _sync(world.device)
+    before = _memory_mb(world.device)
     start = time.perf_counter()
-    with torch.autograd.graph.saved_tensors_hooks(pack, lambda tensor: tensor):
-        for _ in range(window):
-            state = world.step(state, outputs)
+    for _ in range(window):
+        state = advance(world, state, outputs, recompute)
+    _sync(world.device)
+    kept = (_memory_mb(world.device) - before) / window
     loss = (state.positions - 50).square().sum()
     loss.backward()
     _sync(world.device)
     elapsed = (time.perf_counter() - start) / window * 1e3
-    return elapsed, sum(saved.values()) / window / 2**20
+    return elapsed, kept
 
 
 def run(resolution: int, threads: int, device: str, steps: int, window: int, batch: int) -> dict:
@@ -73,7 +85,8 @@ def run(resolution: int, threads: int, device: str, steps: int, window: int, bat
     cfg = SimConfig(resolution=resolution, smoke=False)  # the configuration training uses
     single = World(cfg, batch_size=1, num_spheres=1, device=device)
     forward = forward_ms(single, steps)
-    backward, memory = backward_window(single, window)
+    backward, memory = backward_window(single, window, recompute=False)
+    backward_recompute, memory_recompute = backward_window(single, window, recompute=True)
     batched = World(cfg, batch_size=batch, num_spheres=1, device=device)
     throughput = batch / forward_ms(batched, max(steps // 4, 5)) * 1e3
     return {
@@ -82,9 +95,29 @@ def run(resolution: int, threads: int, device: str, steps: int, window: int, bat
         "device": device,
         "forward_ms_per_step": round(forward, 3),
         "forward_backward_ms_per_step": round(backward, 3),
-        "saved_mb_per_step": round(memory, 3),
-        f"batch{batch}_episode_steps_per_s": round(throughput, 1),
+        "kept_mb_per_step": round(memory, 3),
+        "forward_backward_ms_per_step_recompute": round(backward_recompute, 3),
+        "kept_mb_per_step_recompute": round(memory_recompute, 3),
+        "batch": batch,
+        "batched_episode_steps_per_s": round(throughput, 1),
     }
+
+
+def format_table(rows: list[dict]) -> str:
+    """The rows as a Markdown table (the README's)."""
+    lines = [
+        "| N | threads | forward ms/step | fwd+bwd ms/step | MB/step kept | fwd+bwd ms/step, recompute "
+        "| MB/step kept, recompute | B | batched episode-steps/s |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['resolution']} | {r['threads']} | {r['forward_ms_per_step']:.2f} | "
+            f"{r['forward_backward_ms_per_step']:.2f} | {r['kept_mb_per_step']:.2f} | "
+            f"{r['forward_backward_ms_per_step_recompute']:.2f} | {r['kept_mb_per_step_recompute']:.2f} | "
+            f"{r['batch']} | {r['batched_episode_steps_per_s']:.1f} |"
+        )
+    return "\n".join(lines)
 
 
 def main(
@@ -108,14 +141,7 @@ def main(
         out: JSON file to write.
     """
     rows = [run(n, t, device, steps, window, batch) for n in resolutions for t in threads]
-    header = f"{'N':>4} {'thr':>3} {'fwd ms':>8} {'fwd+bwd ms':>11} {'MB/step':>8} {f'B={batch} steps/s':>14}"
-    print(header)
-    for row in rows:
-        print(
-            f"{row['resolution']:>4} {row['threads']:>3} {row['forward_ms_per_step']:>8.2f} "
-            f"{row['forward_backward_ms_per_step']:>11.2f} {row['saved_mb_per_step']:>8.2f} "
-            f"{row[f'batch{batch}_episode_steps_per_s']:>14.1f}"
-        )
+    print(format_table(rows))
     best = {
         n: min((r for r in rows if r["resolution"] == n), key=lambda r: r["forward_backward_ms_per_step"])["threads"]
         for n in resolutions
