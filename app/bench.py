@@ -10,6 +10,7 @@ the same machine, whose software WebGL competes with the world for the same core
 from __future__ import annotations
 
 import asyncio
+import tempfile
 import threading
 import time
 
@@ -127,11 +128,15 @@ class ChromiumViewers:
         from playwright.sync_api import sync_playwright
 
         self._playwright = sync_playwright().start()
-        self._browser = self._playwright.chromium.launch(executable_path=self.executable, args=self.ARGS)
-        for _ in range(self.count):
-            page = self._browser.new_page(viewport={"width": 1280, "height": 800})
-            page.goto(self.url)
-            page.wait_for_selector("canvas", timeout=60_000)
+        try:
+            self._browser = self._playwright.chromium.launch(executable_path=self.executable, args=self.ARGS)
+            for _ in range(self.count):
+                page = self._browser.new_page(viewport={"width": 1280, "height": 800})
+                page.goto(self.url)
+                page.wait_for_selector("canvas", state="attached", timeout=60_000)
+        except Exception:
+            self._playwright.stop()
+            raise
         return self
 
     def __exit__(self, *exc) -> None:
@@ -174,6 +179,7 @@ def main(
     policy: str | None = None,
     untrained: bool = False,
     device: str = "cpu",
+    threads: int = 1,
 ) -> list[dict]:
     """Measure the playground: sim steps/s (policy in the loop) and scene updates/s with 0, 1 and 5 viewers.
 
@@ -188,10 +194,13 @@ def main(
         policy: Pretrained policy; default: the task's.
         untrained: Use an untrained controller of the same architecture (before pretrained policies exist).
         device: cpu or cuda.
+        threads: torch threads for the world (as `play`'s option).
     """
     import os
 
     import torch
+
+    torch.set_num_threads(threads)
 
     from app.play import Playground, PlaygroundConfig
     from app.world_runner import DEFAULT_POLICY
@@ -213,7 +222,7 @@ def main(
         device=device,
         steps_per_second=steps_per_second,
         scene_hz=scene_hz,
-        recordings_dir="recordings",
+        recordings_dir=tempfile.mkdtemp(prefix="bench-play-"),  # nothing is recorded; keep the real folder clean
     )
     playground = Playground(config, load_policy=load_policy).start()
     rows = []

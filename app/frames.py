@@ -142,9 +142,7 @@ class FrameRenderer:
             if frame.trail.shape[0] >= 2:
                 draw.line([self._to_pixels(p[a], p[b]) for p in frame.trail[:, k]], fill=color, width=2)
             cx, cy = self._to_pixels(frame.positions[k, a], frame.positions[k, b])
-            draw.ellipse(
-                (cx - radius, cy - radius, cx + radius, cy + radius), fill=color, outline=(20, 20, 20)
-            )
+            draw.ellipse((cx - radius, cy - radius, cx + radius, cy + radius), fill=color, outline=(20, 20, 20))
             gx, gy = self._to_pixels(frame.goals[k, a], frame.goals[k, b])
             for width, fill in ((6, (255, 255, 255)), (3, color)):
                 draw.line((gx - 9, gy, gx + 9, gy), fill=fill, width=width)

@@ -79,9 +79,7 @@ class PlaygroundGui:
             self.gui_vertical_y = gui.add_slider(
                 "at y", min=0.0, max=100.0, step=1.0, initial_value=settings.vertical_y
             )
-            self.gui_horizontal_on = gui.add_checkbox(
-                "Horizontal (x-y)", initial_value=settings.horizontal_visible
-            )
+            self.gui_horizontal_on = gui.add_checkbox("Horizontal (x-y)", initial_value=settings.horizontal_visible)
             self.gui_horizontal_z = gui.add_slider(
                 "at z", min=0.0, max=100.0, step=1.0, initial_value=settings.horizontal_z
             )
@@ -224,9 +222,7 @@ class PlaygroundGui:
             self.gui_wind_on.value = speed > 0
             if speed > 0:
                 self.gui_wind_strength.value = round(200 * speed / self.runner.cfg.max_emitter_speed) / 2
-                self.gui_wind_direction.value = (
-                    round(math.degrees(math.atan2(*snapshot.wind[::-1])) / 5) * 5 % 360
-                )
+                self.gui_wind_direction.value = round(math.degrees(math.atan2(*snapshot.wind[::-1])) / 5) * 5 % 360
         self._refresh_recording()
 
     def _refresh_recording(self) -> None:
@@ -269,10 +265,7 @@ class PlaygroundGui:
                 (history.steps.astype(float), *(history.distances[:, k] for k in range(count))),
                 (
                     x_axis,
-                    *(
-                        viser.uplot.Series(label=f"sphere {k + 1}", stroke=color(k), width=2)
-                        for k in range(count)
-                    ),
+                    *(viser.uplot.Series(label=f"sphere {k + 1}", stroke=color(k), width=2) for k in range(count)),
                 ),
                 title="Distance to goal",
                 scales=scales,

@@ -13,6 +13,7 @@ import sys
 import threading
 import time
 
+import torch
 import uvicorn
 import viser
 
@@ -145,6 +146,7 @@ def main(
     recordings_dir: str = "recordings",
     max_recordings_mb: float = 1024.0,
     seed: int = 0,
+    threads: int = 1,
 ) -> None:
     """Start the real-time playground: a 3D viewer (viser) and a JSON API, around one shared world.
 
@@ -161,6 +163,8 @@ def main(
         recordings_dir: Folder for recordings.
         max_recordings_mb: Size cap of the recordings folder.
         seed: Seed of the starts and goals.
+        threads: torch threads for the world; 1 is fastest on 2 cores, where the scene, the servers (and a
+            local browser) need the other one.
     """
     config = PlaygroundConfig(
         host=host,
@@ -177,29 +181,24 @@ def main(
         seed=seed,
         with_api=False,
     )
+    torch.set_num_threads(threads)
     try:
         playground = Playground(config).start()
     except (ValueError, OSError) as err:
         sys.exit(f"fluid-streams play: {err}")
     # uvicorn runs in the main thread so that its signal handlers turn Ctrl-C into a clean shutdown.
-    app = create_app(
-        playground.runner, playground.store, playground.recorder, viewer_url=playground.viewer_url
-    )
+    app = create_app(playground.runner, playground.store, playground.recorder, viewer_url=playground.viewer_url)
     if not port_is_free(host, api_port):
         playground.stop()
         sys.exit(f"fluid-streams play: port {api_port} on {host} is in use; pick another with --api-port")
     playground.api_port = api_port
-    print(
-        f"fluid-streams playground: {task}, policy {playground.runner.policy_name}, {resolution}^3, {device}"
-    )
+    print(f"fluid-streams playground: {task}, policy {playground.runner.policy_name}, {resolution}^3, {device}")
     print(f"  3D viewer:      {playground.viewer_url}")
     print(f"  landing page:   {playground.api_url}/")
     print(f"  JSON API docs:  {playground.api_url}/docs")
     print("  Ctrl-C stops.", flush=True)
     try:
-        uvicorn.Server(
-            uvicorn.Config(app, host=host, port=api_port, log_level="warning", lifespan="off")
-        ).run()
+        uvicorn.Server(uvicorn.Config(app, host=host, port=api_port, log_level="warning", lifespan="off")).run()
     except KeyboardInterrupt:
         pass  # uvicorn re-raises the Ctrl-C it handled; the shutdown below is the answer to it
     finally:

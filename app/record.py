@@ -93,9 +93,7 @@ def main(
     """
     try:
         cfg = sim.SimConfig(resolution=resolution)
-        runner = WorldRunner(
-            cfg, task=task, policy=policy or DEFAULT_POLICY.get(task), device=device, seed=seed
-        )
+        runner = WorldRunner(cfg, task=task, policy=policy or DEFAULT_POLICY.get(task), device=device, seed=seed)
         if not 0.0 <= wind_strength <= 20.0:
             raise ValueError(f"wind_strength must be in [0, 20] percent, got {wind_strength}")
         speed = wind_strength / 100.0 * cfg.max_emitter_speed

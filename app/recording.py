@@ -237,9 +237,7 @@ class Recorder:
             self._trail.clear()  # a reset or a task change: the old trail no longer belongs
         self._last_step = snapshot.step
         self._trail.append(snapshot.positions)
-        frame = frame_from_snapshot(
-            snapshot, np.stack(self._trail), self._frames, self.runner.cfg, self.slice_field
-        )
+        frame = frame_from_snapshot(snapshot, np.stack(self._trail), self._frames, self.runner.cfg, self.slice_field)
         try:
             self._queue.put(frame, timeout=0.05)  # never stall the world for long on a slow encoder
             self._frames += 1

@@ -43,9 +43,7 @@ def sphere_color(index: int) -> tuple[int, int, int]:
 def domain_edges(size: float) -> np.ndarray:
     """[12, 2, 3] the edges of the cube [0, size]^3."""
     corners = np.array([[x, y, z] for x in (0, size) for y in (0, size) for z in (0, size)], dtype=np.float32)
-    pairs = [
-        (a, b) for a in range(8) for b in range(a + 1, 8) if np.count_nonzero(corners[a] != corners[b]) == 1
-    ]
+    pairs = [(a, b) for a in range(8) for b in range(a + 1, 8) if np.count_nonzero(corners[a] != corners[b]) == 1]
     return np.stack([corners[[a, b]] for a, b in pairs])
 
 
@@ -213,9 +211,7 @@ class PlaygroundScene:
         length = WIND_ARROW_LENGTH * np.linalg.norm(wind) / self.cfg.max_wind_speed
         direction = np.append(wind / max(np.linalg.norm(wind), 1e-12), 0.0)
         centre = np.array([size / 2, size / 2, size * 0.8])
-        return np.stack([centre - direction * length / 2, centre + direction * length / 2])[None].astype(
-            np.float32
-        )
+        return np.stack([centre - direction * length / 2, centre + direction * length / 2])[None].astype(np.float32)
 
     def update(self) -> bool:
         """Send one frame if anything changed; returns whether it did."""
@@ -266,9 +262,7 @@ class PlaygroundScene:
         volume = slices.field_volume(snapshot.sim_state, settings.field, self.cfg)
         size = self.cfg.domain_size
         if settings.vertical_visible:
-            self.vertical_slice.image = slices.to_rgba(
-                slices.vertical_slice(volume, settings.vertical_y, self.cfg)
-            )
+            self.vertical_slice.image = slices.to_rgba(slices.vertical_slice(volume, settings.vertical_y, self.cfg))
             self.vertical_slice.position = (size / 2, settings.vertical_y, size / 2)
         if settings.horizontal_visible:
             self.horizontal_slice.image = slices.to_rgba(

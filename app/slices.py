@@ -56,11 +56,7 @@ def to_rgb(values: np.ndarray, colormap: str = "magma") -> np.ndarray:
     return colormap_lut(colormap)[index]
 
 
-def to_rgba(
-    values: np.ndarray, colormap: str = "magma", min_alpha: int = 30, max_alpha: int = 210
-) -> np.ndarray:
+def to_rgba(values: np.ndarray, colormap: str = "magma", min_alpha: int = 30, max_alpha: int = 210) -> np.ndarray:
     """[H, W, 4] uint8 image of values in [0, 1]: faint where empty, never opaque: spheres show through."""
-    alpha = (min_alpha + (max_alpha - min_alpha) * np.clip(np.nan_to_num(values), 0.0, 1.0) ** 0.5).astype(
-        np.uint8
-    )
+    alpha = (min_alpha + (max_alpha - min_alpha) * np.clip(np.nan_to_num(values), 0.0, 1.0) ** 0.5).astype(np.uint8)
     return np.concatenate([to_rgb(values, colormap), alpha[..., None]], axis=-1)

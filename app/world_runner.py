@@ -312,9 +312,7 @@ class WorldRunner:
             start = time.perf_counter()
             with torch.no_grad():
                 state = self._state
-                outputs, self._hidden = self._policy(
-                    state.positions, state.velocities, self._goals, self._hidden
-                )
+                outputs, self._hidden = self._policy(state.positions, state.velocities, self._goals, self._hidden)
                 self._state = self._world.step(state, outputs.to(state.positions.dtype))
             now = time.perf_counter()
             self._compute_ms.append(1000.0 * (now - start))
@@ -377,7 +375,7 @@ class WorldRunner:
             delay = next_time - time.perf_counter()
             if delay > 0:
                 with self._lock:
-                    # Wakes early on speed / pause / stop commands; reschedules from now after a speed change.
+                    # Wakes early on speed, pause and stop commands.
                     self._wake.wait(delay)
             elif delay < -CATCH_UP_STEPS * period:
                 next_time = time.perf_counter()  # far behind: give up the lost time rather than burst
@@ -405,8 +403,7 @@ class WorldRunner:
         controls = self._policy_controls(policy)
         if controls is not None and controls != SPHERES_PER_TASK[task]:
             raise ValueError(
-                f"policy '{name}' controls {controls} sphere(s) but task '{task}' has "
-                f"{SPHERES_PER_TASK[task]}"
+                f"policy '{name}' controls {controls} sphere(s) but task '{task}' has {SPHERES_PER_TASK[task]}"
             )
         return policy
 

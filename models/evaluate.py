@@ -24,7 +24,7 @@ from tqdm import tqdm  # noqa: E402
 
 import sim  # noqa: E402
 from models import metrics  # noqa: E402
-from models.pretrained import load_pretrained  # noqa: E402
+from models.pretrained import load_pretrained, sim_mismatch  # noqa: E402
 from models.tasks import get_task, sample_episodes  # noqa: E402
 
 RESULTS_DIR = pathlib.Path(__file__).resolve().parent.parent / "results"
@@ -95,9 +95,7 @@ def plot_figures(out_dir: pathlib.Path, positions, goals, kind: str, title: str,
     fig.savefig(out_dir / "deviation.png", dpi=110)
     plt.close(fig)
 
-    histograms = [
-        ("final_distance.png", metrics.final_distance(positions, goals).flatten(), "final distance")
-    ]
+    histograms = [("final_distance.png", metrics.final_distance(positions, goals).flatten(), "final distance")]
     if kind != "keep":
         excess = metrics.path_excess_percent(positions).flatten()
         histograms.append(("path_excess.png", excess[torch.isfinite(excess)], "path excess [%]"))
@@ -155,21 +153,17 @@ def main(
     total = max(steps, long_steps)
     generator = torch.Generator().manual_seed(seed)
     cfg = sim.SimConfig(resolution=resolution, smoke=False)
-    drawn = sample_episodes(
-        spec.eval, episodes, generator, cfg.sphere_radius, cfg.domain_size, cfg.max_emitter_speed
-    )
+    drawn = sample_episodes(spec.eval, episodes, generator, cfg)
+    mismatch = sim_mismatch(getattr(net, "training_info", {}).get("sim"), cfg)
+    if mismatch:
+        print(f"warning: policy was trained with a different simulator: {mismatch}")
     began = time.monotonic()
     positions, outputs = [], []
     for start in tqdm(range(0, episodes, batch_size), disable=not progress, desc=f"eval {task}"):
         chunk = type(drawn)(
-            *(
-                getattr(drawn, f)[start : start + batch_size]
-                for f in ("positions", "velocities", "goals", "wind")
-            )
+            *(getattr(drawn, f)[start : start + batch_size] for f in ("positions", "velocities", "goals", "wind"))
         )
-        world = sim.World(
-            cfg, batch_size=chunk.positions.shape[0], num_spheres=spec.eval.num_spheres, device=device
-        )
+        world = sim.World(cfg, batch_size=chunk.positions.shape[0], num_spheres=spec.eval.num_spheres, device=device)
         p, u = rollout(net, world, chunk, total, progress=progress)
         positions.append(p)
         outputs.append(u)
@@ -182,6 +176,7 @@ def main(
         "resolution": resolution,
         "seed": seed,
         "wall_seconds": round(time.monotonic() - began, 1),
+        "sim_mismatch": mismatch,
         f"steps_{steps}": metrics.summarise(positions[:, : steps + 1], goals, outputs[:, :steps], spec.kind),
     }
     if long_steps > steps:

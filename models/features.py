@@ -29,8 +29,8 @@ class FeatureScales:
     sphere_radius: float = 10.0  # radius of every sphere, domain units
     subsamples: int = 8  # sub-samples per tile side for the anti-aliased footprint (8 -> 64 per tile)
     length_scale: float = 50.0  # heights and goal distances are divided by this (domain units)
-    speed_scale: float = 0.5  # vertical speed divided by this (units / time) in map 3; spheres move at ~0.1-1
-    velocity_horizon: float = 10.0  # time (20 steps) the mask is displaced by the velocity in map 2
+    speed_scale: float = 1.0  # vertical speed divided by this (units / time) in map 3; spheres move at ~0.1-2
+    velocity_horizon: float = 5.0  # time (10 steps) the mask is displaced by the velocity in map 2
 
     @property
     def tile(self) -> float:

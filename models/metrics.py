@@ -78,9 +78,7 @@ def summarise(positions: torch.Tensor, goals: torch.Tensor, outputs: torch.Tenso
     }
     if task_kind == "keep":
         summary["max_distance"] = _stats(max_distance(positions, goals).flatten())
-        summary["within_5_every_step"] = (
-            (max_distance(positions, goals) < WITHIN).all(dim=1).double().mean().item()
-        )
+        summary["within_5_every_step"] = (max_distance(positions, goals) < WITHIN).all(dim=1).double().mean().item()
     else:
         summary["path_excess_percent"] = _stats(path_excess_percent(positions).flatten())
     if task_kind == "two_objects":

@@ -7,6 +7,7 @@ that names the file and says what is wrong.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import pathlib
 
@@ -72,7 +73,28 @@ def load_policy(directory: str | pathlib.Path, device="cpu") -> RecurrentConvCon
         if not torch.isfinite(tensors[key]).all():
             raise ValueError(f"{weights_path}: tensor '{key}' contains NaN or infinite values")
     policy.load_state_dict(tensors)
+    policy.training_info = data.get("training", {})  # how it was trained, incl. the SimConfig ("sim")
     return policy.to(device).eval()
+
+
+# Fields that may differ between the simulator a policy was trained in and one it drives.
+SIM_FIELDS_FREE = ("resolution", "smoke", "smoke_gradients")
+
+
+def sim_mismatch(trained: dict | None, current) -> dict:
+    """{field: (trained, current)} for the SimConfig fields (apart from resolution and smoke) that differ.
+
+    trained: the "sim" dict stored with a policy or checkpoint (None: unknown, no mismatch reported);
+    current: a sim.SimConfig.
+    """
+    if not trained:
+        return {}
+    now = dataclasses.asdict(current)
+    return {
+        key: (trained.get(key), value)
+        for key, value in now.items()
+        if key not in SIM_FIELDS_FREE and trained.get(key) != value
+    }
 
 
 def available() -> list[str]:

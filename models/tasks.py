@@ -15,6 +15,8 @@ import math
 
 import torch
 
+import sim
+
 GOAL_LOW = (15.0, 15.0, 15.0)  # goal box, domain units
 GOAL_HIGH = (85.0, 85.0, 50.0)
 TABLE_MARGIN = 10.0  # table starts keep the sphere's centre this far from the table's edges
@@ -56,9 +58,7 @@ TASKS: dict[str, Task] = {
     t.name: t
     for t in [
         Task("keep", "keep", Scenario(start_table=0.0, start_goal=1.0), "move", GENERAL),
-        Task(
-            "keep_wind", "keep", Scenario(start_table=0.0, start_goal=1.0, wind_fraction=0.2), "move", GENERAL
-        ),
+        Task("keep_wind", "keep", Scenario(start_table=0.0, start_goal=1.0, wind_fraction=0.2), "move", GENERAL),
         Task("move", "move", Scenario(), "move", GENERAL),
         Task("move_wind", "move", Scenario(wind_fraction=0.2), "move", GENERAL),
         Task(
@@ -112,14 +112,14 @@ def _table_positions(batch, spheres, radius, domain_size, generator) -> torch.Te
 
 
 def sample_episodes(
-    scenario: Scenario,
-    batch_size: int,
-    generator: torch.Generator,
-    sphere_radius: float = 10.0,
-    domain_size: float = 100.0,
-    max_emitter_speed: float = 2.0,
+    scenario: Scenario, batch_size: int, generator: torch.Generator, sim_cfg: sim.SimConfig | None = None
 ) -> Episodes:
-    """Draw B episodes' initial conditions (float64 on the CPU; move them to the world's dtype/device)."""
+    """Draw B episodes' initial conditions (float64 on the CPU; move them to the world's dtype/device).
+
+    sim_cfg supplies the sphere radius, the table size and the largest wind (default sim.SimConfig()).
+    """
+    sim_cfg = sim_cfg or sim.SimConfig()
+    sphere_radius, domain_size = sim_cfg.sphere_radius, sim_cfg.domain_size
     b, k = batch_size, scenario.num_spheres
     if scenario.fixed_goals is not None:
         if len(scenario.fixed_goals) != k:
@@ -128,9 +128,7 @@ def sample_episodes(
     else:
         goals = _uniform((b, k, 3), GOAL_LOW, GOAL_HIGH, generator)
 
-    shares = torch.tensor(
-        [scenario.start_table, scenario.start_goal, scenario.start_air], dtype=torch.float64
-    )
+    shares = torch.tensor([scenario.start_table, scenario.start_goal, scenario.start_air], dtype=torch.float64)
     if (shares < 0).any() or shares.sum() <= 0:
         raise ValueError(f"start shares must be >= 0 and not all zero, got {shares.tolist()}")
     kind = torch.multinomial(shares, b, replacement=True, generator=generator)  # [B]: 0 table, 1 goal, 2 air
@@ -150,7 +148,7 @@ def sample_episodes(
     positions = torch.where(select == 0, table, torch.where(select == 1, goals, air))
     velocities = torch.where(select == 2, air_velocity, torch.zeros_like(air_velocity))
 
-    speed = _uniform((b,), 0.0, scenario.wind_fraction * max_emitter_speed, generator)
+    speed = _uniform((b,), 0.0, scenario.wind_fraction * sim_cfg.max_emitter_speed, generator)
     speed = speed * (torch.rand(b, generator=generator, dtype=torch.float64) < scenario.wind_share)
     angle = _uniform((b,), 0.0, 2 * math.pi, generator)
     wind = torch.stack([speed * torch.cos(angle), speed * torch.sin(angle)], dim=-1)

@@ -31,6 +31,7 @@ from tqdm import tqdm
 import sim
 from models import pretrained
 from models.controller import ControllerConfig, RecurrentConvController
+from models.pretrained import sim_mismatch
 from models.tasks import Scenario, get_task, sample_episodes
 
 
@@ -39,14 +40,14 @@ class TrainConfig:
     """Everything a training run depends on (saved in every checkpoint)."""
 
     iterations: int = 2000  # total optimiser steps, the paper's 2000
-    batch_size: int = 2  # episodes per process and iteration (cost grows ~linearly with it on CPU)
-    resolution: int = 16  # simulation grid for the first iterations - final_iterations
+    batch_size: int = 1  # episodes per process and iteration (cost grows ~linearly with it on CPU)
+    resolution: int = 32  # simulation grid (for the first iterations - final_iterations)
     final_resolution: int = 32  # grid for the last final_iterations (the paper's 32^3)
     final_iterations: int = 0  # iterations at final_resolution at the end of the run (curriculum)
     min_steps: int = 80  # shortest episode, steps
     max_steps: int = 280  # longest episode, steps (the length is uniform in [min_steps, max_steps])
     backprop_steps: int = 80  # truncated BPTT: gradients flow through the last this many steps
-    lr: float = 5e-4  # Adam learning rate (the paper: stable in [1e-4, 1e-3])
+    lr: float = 1e-3  # Adam learning rate (the paper: stable in [1e-4, 1e-3])
     grad_clip: float = 1.0  # max global gradient norm
     beta: float | None = None  # energy weight; None: the task's (0.001, energy 0.02)
     episodes: str = "train"  # "train": the task's training mix of starts and winds; "eval": its evaluated
@@ -62,15 +63,10 @@ class TrainConfig:
     controller: ControllerConfig = dataclasses.field(default_factory=ControllerConfig)  # architecture
 
 
-def _episode_loss(
-    policy, world: sim.World, scenario: Scenario, cfg: TrainConfig, beta: float, generator, device
-):
+def _episode_loss(policy, world: sim.World, scenario: Scenario, cfg: TrainConfig, beta: float, generator, device):
     """Run one batch of episodes; returns (loss, final distance [B, K]) for the backpropagated window."""
     dtype = world.dtype
-    simc = world.cfg
-    episodes = sample_episodes(
-        scenario, cfg.batch_size, generator, simc.sphere_radius, simc.domain_size, simc.max_emitter_speed
-    )
+    episodes = sample_episodes(scenario, cfg.batch_size, generator, world.cfg)
     steps = int(torch.randint(cfg.min_steps, cfg.max_steps + 1, (1,), generator=generator))
     goals = episodes.goals.to(device, dtype)
     state = world.reset(
@@ -122,13 +118,16 @@ def _resolve_device(name: str, rank: int) -> torch.device:
     return torch.device(name)
 
 
-def _save_checkpoint(path: pathlib.Path, policy, optimizer, iteration: int, cfg: TrainConfig, task: str):
+def _save_checkpoint(
+    path: pathlib.Path, policy, optimizer, iteration: int, cfg: TrainConfig, task: str, sim_cfg: sim.SimConfig
+):
     data = {
         "policy": policy.state_dict(),
         "optimizer": optimizer.state_dict(),
         "iteration": iteration,
         "task": task,
         "train_config": json.dumps(dataclasses.asdict(cfg)),
+        "sim_config": json.dumps(dataclasses.asdict(sim_cfg)),
     }
     tmp = path.with_suffix(".tmp")
     torch.save(data, tmp)
@@ -138,10 +137,11 @@ def _save_checkpoint(path: pathlib.Path, policy, optimizer, iteration: int, cfg:
 def _load_checkpoint(path: pathlib.Path) -> dict:
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
-        for key in ("policy", "optimizer", "iteration", "task", "train_config"):
+        for key in ("policy", "optimizer", "iteration", "task", "train_config", "sim_config"):
             if key not in data:
                 raise KeyError(key)
         data["train_config"] = json.loads(data["train_config"])
+        data["sim_config"] = json.loads(data["sim_config"])
     except FileNotFoundError as err:
         raise ValueError(f"--resume: no checkpoint at {path}") from err
     except Exception as err:  # torch.load raises many kinds for a corrupt file
@@ -166,6 +166,11 @@ def _resumed_config(checkpoint: dict, given: TrainConfig, task: str, path: pathl
     """The checkpoint's TrainConfig, with the command line's RESUME_OVERRIDES."""
     if checkpoint["task"] != task:
         raise ValueError(f"checkpoint {path} is for task '{checkpoint['task']}', not '{task}'")
+    mismatch = sim_mismatch(
+        checkpoint["sim_config"], sim.SimConfig(resolution=checkpoint["sim_config"]["resolution"], smoke=False)
+    )
+    if mismatch:
+        raise ValueError(f"checkpoint {path} was trained with another simulator calibration: {mismatch}")
     saved = dict(checkpoint["train_config"])
     try:
         saved["controller"] = ControllerConfig.from_dict(saved["controller"])
@@ -197,9 +202,7 @@ def _tensorboard(run_dir: pathlib.Path):
     return SummaryWriter(str(run_dir / "tensorboard"))
 
 
-def main(
-    task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPrefixes] = TrainConfig()
-) -> dict:
+def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPrefixes] = TrainConfig()) -> dict:
     """Train a policy for a task (keep, keep_wind, move, move_wind, two_objects, energy).
 
     Returns the last iteration's metrics. Checkpoints go to config.run_dir (default runs/<task>).
@@ -215,9 +218,7 @@ def main(
         raise ValueError(f"episodes must be 'train' or 'eval', got '{cfg.episodes}'")
     scenario = spec.train if cfg.episodes == "train" else spec.eval
     if cfg.controller.num_spheres != scenario.num_spheres:
-        cfg = dataclasses.replace(
-            cfg, controller=dataclasses.replace(cfg.controller, num_spheres=scenario.num_spheres)
-        )
+        cfg = dataclasses.replace(cfg, controller=dataclasses.replace(cfg.controller, num_spheres=scenario.num_spheres))
     rank, world_size = _distributed()
     device = _resolve_device(cfg.device, rank)
     torch.set_num_threads(cfg.threads)
@@ -298,7 +299,8 @@ def main(
                     tb.add_scalar(key, record[key], iteration)
             done = iteration + 1 == cfg.iterations
             if done or time.monotonic() - last_checkpoint > 60 * cfg.checkpoint_minutes:
-                _save_checkpoint(checkpoint_path, policy, optimizer, iteration + 1, cfg, task)
+                sim_cfg = worlds[resolution].cfg
+                _save_checkpoint(checkpoint_path, policy, optimizer, iteration + 1, cfg, task, sim_cfg)
                 if cfg.export:
                     pretrained.save_policy(
                         policy,
@@ -311,6 +313,7 @@ def main(
                             "beta": beta,
                             "lr": cfg.lr,
                             "seed": cfg.seed,
+                            "sim": dataclasses.asdict(sim_cfg),
                         },
                     )
                 last_checkpoint = time.monotonic()

@@ -3,13 +3,11 @@
 For each resolution: forward ms/step (B = 1, K = 1), forward+backward ms/step over an 80-step window, memory kept
 for backpropagation per step, and batched forward throughput in episode-steps/s at B = 16, each at every thread
 count asked for; the window is measured twice, storing every step's intermediates and recomputing them
-(``sim.rollout``'s ``recompute``). Memory per step is the growth of the process's resident memory over the
-forward pass of the window, divided by its length. Prints a table and writes JSON.
+(``sim.rollout``'s ``recompute``). Prints a table and writes JSON.
 """
 
 from __future__ import annotations
 
-import gc
 import json
 import os
 import platform
@@ -50,33 +48,35 @@ def forward_ms(world: World, steps: int) -> float:
     return (time.perf_counter() - start) / steps * 1e3
 
 
-def _resident_mb() -> float:
-    with open("/proc/self/statm") as statm:
-        return int(statm.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
-
-
-def _memory_mb(device: torch.device) -> float:
-    if device.type == "cuda":
-        return torch.cuda.memory_allocated(device) / 2**20
-    return _resident_mb()
+def _state_mb(state) -> float:
+    return sum(t.untyped_storage().nbytes() for t in vars(state).values() if isinstance(t, torch.Tensor)) / 2**20
 
 
 def backward_window(world: World, window: int, recompute: bool) -> tuple[float, float]:
-    """Forward+backward ms/step over ``window`` steps, and MB kept for the backward pass per step."""
+    """Forward+backward ms/step over ``window`` steps, and MB kept for the backward pass per step.
+
+    Stored intermediates are counted as the distinct storages autograd saves; with recomputation, what the
+    checkpoint keeps is each step's input state (its intermediates are freed and rebuilt in the backward pass).
+    """
     state, outputs = _start(world)
     outputs = outputs.clone().requires_grad_()
-    gc.collect()
+    saved: dict[int, int] = {}
+
+    def pack(tensor):
+        storage = tensor.untyped_storage()
+        saved[storage.data_ptr()] = storage.nbytes()
+        return tensor
+
     _sync(world.device)
-    before = _memory_mb(world.device)
     start = time.perf_counter()
-    for _ in range(window):
-        state = advance(world, state, outputs, recompute)
-    _sync(world.device)
-    kept = (_memory_mb(world.device) - before) / window
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda tensor: tensor):
+        for _ in range(window):
+            state = advance(world, state, outputs, recompute)
     loss = (state.positions - 50).square().sum()
     loss.backward()
     _sync(world.device)
     elapsed = (time.perf_counter() - start) / window * 1e3
+    kept = _state_mb(state) if recompute else sum(saved.values()) / 2**20 / window
     return elapsed, kept
 
 
@@ -85,6 +85,7 @@ def run(resolution: int, threads: int, device: str, steps: int, window: int, bat
     cfg = SimConfig(resolution=resolution, smoke=False)  # the configuration training uses
     single = World(cfg, batch_size=1, num_spheres=1, device=device)
     forward = forward_ms(single, steps)
+    backward_window(single, 5, recompute=True)  # the first checkpointed window pays one-off set-up costs
     backward, memory = backward_window(single, window, recompute=False)
     backward_recompute, memory_recompute = backward_window(single, window, recompute=True)
     batched = World(cfg, batch_size=batch, num_spheres=1, device=device)
@@ -149,7 +150,7 @@ def main(
     print("best thread count (by forward+backward):", best)
     report = {
         "machine": {
-            "cpu_count": torch.get_num_threads(),
+            "cpu_count": os.cpu_count(),
             "platform": platform.platform(),
             "torch": torch.__version__,
         },

@@ -92,9 +92,7 @@ def test_set_wind(world):
     assert client.put("/api/wind", json={"wind": [0.2, 0.1]}).json()["wind"] == [0.2, 0.1]
     response = client.put("/api/wind", json={"wind": [5.0, 0.0]})
     assert response.status_code == 422 and "exceeds the maximum" in response.json()["detail"]
-    response = client.put(
-        "/api/wind", content=b'{"wind": [Infinity, 0]}', headers={"content-type": "application/json"}
-    )
+    response = client.put("/api/wind", content=b'{"wind": [Infinity, 0]}', headers={"content-type": "application/json"})
     assert response.status_code == 422
     assert client.put("/api/wind", json={"wind": [0.1]}).status_code == 422
     assert runner.snapshot().wind.tolist() == [0.2, 0.1]
@@ -104,9 +102,7 @@ def test_set_wind(world):
 def test_set_task_and_policy(world):
     client, runner = world
     state = client.put("/api/task", json={"task": "two_objects"}).json()
-    assert (
-        state["task"] == "two_objects" and len(state["positions"]) == 2 and state["policy"] == "two_objects"
-    )
+    assert state["task"] == "two_objects" and len(state["positions"]) == 2 and state["policy"] == "two_objects"
     response = client.put("/api/task", json={"task": "juggle"})
     assert response.status_code == 422 and "keep" in response.text
     response = client.put("/api/policy", json={"policy": "move"})  # one sphere: cannot drive two objects
@@ -151,11 +147,7 @@ def test_recordings_start_stop_list_download(world):
     listed = client.get("/api/recordings").json()
     assert [r["name"] for r in listed] == [name]
     video = client.get(f"/api/recordings/{name}.mp4")
-    assert (
-        video.status_code == 200
-        and video.headers["content-type"] == "video/mp4"
-        and len(video.content) > 1000
-    )
+    assert video.status_code == 200 and video.headers["content-type"] == "video/mp4" and len(video.content) > 1000
     for bad in [
         "../pyproject.toml",
         "..%2F..%2Fpyproject.toml",

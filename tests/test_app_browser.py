@@ -81,19 +81,20 @@ def test_landing_page_and_viewer_render(playground):
             assert "fluid-streams" in page.title()
             viewer_link = page.get_attribute("#viewer-link", "href")
             assert viewer_link.rstrip("/").endswith(str(playground.server.get_port()))
-            page.wait_for_function(
-                "document.getElementById('state').textContent.includes('steps/s')", timeout=15_000
-            )
+            page.wait_for_function("document.getElementById('state').textContent.includes('steps/s')", timeout=15_000)
             page.screenshot(path=str(ARTIFACTS / "browser-landing.png"), full_page=True)
 
             page.goto(viewer_link)
-            canvas = page.wait_for_selector("canvas", timeout=30_000)
+            # The 3D view is the page's largest canvas (the plots in the panel are canvases too).
+            largest = (
+                "[...document.querySelectorAll('canvas')].sort((a, b) => b.width * b.height - a.width * a.height)[0]"
+            )
+            page.wait_for_function(f"(() => {{ const c = {largest}; return c && c.width > 200; }})()", timeout=30_000)
+            canvas = page.evaluate_handle(largest).as_element()
             deadline = time.monotonic() + 45.0
             while True:  # software WebGL on 2 shared cores: give the first frames time
                 canvas.screenshot(path=str(ARTIFACTS / "browser-canvas.png"))
-                pixels = np.asarray(Image.open(ARTIFACTS / "browser-canvas.png").convert("RGB")).reshape(
-                    -1, 3
-                )
+                pixels = np.asarray(Image.open(ARTIFACTS / "browser-canvas.png").convert("RGB")).reshape(-1, 3)
                 colours = len(np.unique(pixels // 8, axis=0))
                 if colours > 40 or time.monotonic() > deadline:
                     break

@@ -14,14 +14,10 @@ STEPS = 300  # 10 s at the playground's 30 steps/s
 TOLERANCE = 5.0  # the paper's "within 5 units"
 
 
-@pytest.mark.skipif(
-    "move" not in available_policies(), reason="no pretrained 'move' policy in models/pretrained"
-)
+@pytest.mark.skipif("move" not in available_policies(), reason="no pretrained 'move' policy in models/pretrained")
 @pytest.mark.parametrize("goal", [(30.0, 65.0, 30.0), (70.0, 35.0, 20.0)])
 def test_goal_set_through_the_api_is_reached(tmp_path, goal):
-    runner = WorldRunner(
-        sim.SimConfig(resolution=RESOLUTION, smoke=False), task="move", policy="move", seed=5
-    )
+    runner = WorldRunner(sim.SimConfig(resolution=RESOLUTION, smoke=False), task="move", policy="move", seed=5)
     client = TestClient(create_app(runner, RecordingStore(tmp_path)))
     assert client.put("/api/goals", json={"goals": [goal]}).status_code == 200
     distances = [runner.step_once().distances[0] for _ in range(STEPS)]

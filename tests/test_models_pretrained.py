@@ -1,10 +1,12 @@
+import dataclasses
 import json
 
 import pytest
 import torch
 
 import models
-from models.pretrained import CONFIG_FILE, PRETRAINED_DIR, WEIGHTS_FILE, available
+import sim
+from models.pretrained import CONFIG_FILE, PRETRAINED_DIR, WEIGHTS_FILE, available, sim_mismatch
 
 
 @pytest.fixture
@@ -71,3 +73,10 @@ def test_shipped_policies_load_and_are_small():
             *(torch.full((1, policy.config.num_spheres, 3), 40.0),) * 3, policy.initial_hidden(1)
         )
         assert outputs.shape == (1, 8, 8)
+
+
+def test_sim_mismatch_ignores_resolution_only():
+    trained = dataclasses.asdict(sim.SimConfig(resolution=16))
+    assert sim_mismatch(trained, sim.SimConfig(resolution=32, smoke=False)) == {}
+    assert sim_mismatch({**trained, "gravity": 0.05}, sim.SimConfig()) == {"gravity": (0.05, 0.03)}
+    assert sim_mismatch(None, sim.SimConfig()) == {}

@@ -1,6 +1,7 @@
 import pytest
 import torch
 
+import sim
 from models.tasks import GOAL_HIGH, GOAL_LOW, TASKS, get_task, sample_episodes
 
 
@@ -20,7 +21,8 @@ def test_keep_starts_at_the_goal_and_wind_up_to_twenty_percent():
     e = draw("keep_wind")
     assert torch.equal(e.positions, e.goals)
     speed = e.wind.norm(dim=-1)
-    assert speed.max() <= 0.2 * 2.0 + 1e-9 and speed.max() > 0.3 and speed.min() >= 0
+    assert speed.max() <= sim.SimConfig().max_wind_speed + 1e-9 and speed.min() >= 0
+    assert speed.max() > 0.7 * sim.SimConfig().max_wind_speed
     assert (e.wind[:, 0] < 0).any() and (e.wind[:, 1] < 0).any()  # every direction
 
 

@@ -123,3 +123,14 @@ def test_ddp_over_two_gloo_processes(tmp_path):
     # Rank 0 draws the same episodes as a single process; its gradient is averaged with rank 1's.
     assert ddp_log[0]["loss"] == pytest.approx(single_log[0]["loss"], rel=1e-6)
     assert ddp_log[0]["grad_norm"] != pytest.approx(single_log[0]["grad_norm"], rel=1e-3)
+
+
+def test_resume_rejects_a_checkpoint_from_another_simulator_calibration(tmp_path):
+    train.main("move", train.TrainConfig(iterations=1, run_dir=str(tmp_path), **TINY))
+    data = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
+    old = json.loads(data["sim_config"])
+    assert old == {**json.loads(data["sim_config"]), "resolution": 8, "smoke": False}
+    data["sim_config"] = json.dumps({**old, "max_emitter_speed": 2.0})
+    torch.save(data, tmp_path / "checkpoint.pt")
+    with pytest.raises(ValueError, match="another simulator calibration.*max_emitter_speed"):
+        train.main("move", train.TrainConfig(iterations=2, run_dir=str(tmp_path), resume=True, **TINY))
