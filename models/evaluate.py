@@ -173,6 +173,7 @@ def main(
     result = {
         "task": task,
         "policy": policy or spec.policy,
+        "policy_training": {k: v for k, v in getattr(net, "training_info", {}).items() if k != "sim"},
         "resolution": resolution,
         "seed": seed,
         "wall_seconds": round(time.monotonic() - began, 1),

@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import os
 import platform
+import statistics
 import time
 from pathlib import Path
 
@@ -80,16 +81,24 @@ def backward_window(world: World, window: int, recompute: bool) -> tuple[float, 
     return elapsed, kept
 
 
-def run(resolution: int, threads: int, device: str, steps: int, window: int, batch: int) -> dict:
+def _median(measure, repeats: int):
+    """The median over ``repeats`` runs of ``measure()`` (a number or a tuple of numbers), element-wise."""
+    results = [measure() for _ in range(repeats)]
+    if isinstance(results[0], tuple):
+        return tuple(statistics.median(column) for column in zip(*results))
+    return statistics.median(results)
+
+
+def run(resolution: int, threads: int, device: str, steps: int, window: int, batch: int, repeats: int) -> dict:
     torch.set_num_threads(threads)
     cfg = SimConfig(resolution=resolution, smoke=False)  # the configuration training uses
     single = World(cfg, batch_size=1, num_spheres=1, device=device)
-    forward = forward_ms(single, steps)
+    forward = _median(lambda: forward_ms(single, steps), repeats)
     backward_window(single, 5, recompute=True)  # the first checkpointed window pays one-off set-up costs
-    backward, memory = backward_window(single, window, recompute=False)
-    backward_recompute, memory_recompute = backward_window(single, window, recompute=True)
+    backward, memory = _median(lambda: backward_window(single, window, recompute=False), repeats)
+    backward_recompute, memory_recompute = _median(lambda: backward_window(single, window, recompute=True), repeats)
     batched = World(cfg, batch_size=batch, num_spheres=1, device=device)
-    throughput = batch / forward_ms(batched, max(steps // 4, 5)) * 1e3
+    throughput = batch / _median(lambda: forward_ms(batched, max(steps // 4, 5)), repeats) * 1e3
     return {
         "resolution": resolution,
         "threads": threads,
@@ -128,6 +137,7 @@ def main(
     steps: int = 100,
     window: int = 80,
     batch: int = 16,
+    repeats: int = 3,
     out: Path = Path("bench.json"),
 ) -> list[dict]:
     """Measure the simulator and write a JSON report.
@@ -139,9 +149,10 @@ def main(
         steps: forward steps timed per measurement.
         window: backpropagation window (training uses 80).
         batch: batch size of the throughput measurement.
+        repeats: each number is the median of this many runs (the machine may be shared).
         out: JSON file to write.
     """
-    rows = [run(n, t, device, steps, window, batch) for n in resolutions for t in threads]
+    rows = [run(n, t, device, steps, window, batch, repeats) for n in resolutions for t in threads]
     print(format_table(rows))
     best = {
         n: min((r for r in rows if r["resolution"] == n), key=lambda r: r["forward_backward_ms_per_step"])["threads"]

@@ -69,9 +69,7 @@ def test_shipped_policies_load_and_are_small():
     for name in available():
         policy = models.load_pretrained(name)
         assert (PRETRAINED_DIR / name / WEIGHTS_FILE).stat().st_size < 1_000_000
-        outputs, _ = policy(
-            *(torch.full((1, policy.config.num_spheres, 3), 40.0),) * 3, policy.initial_hidden(1)
-        )
+        outputs, _ = policy(*(torch.full((1, policy.config.num_spheres, 3), 40.0),) * 3, policy.initial_hidden(1))
         assert outputs.shape == (1, 8, 8)
 
 

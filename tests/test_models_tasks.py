@@ -38,9 +38,7 @@ def test_general_training_mix_covers_every_start_kind():
 def test_two_objects_fixed_goals_and_no_overlap():
     e = draw("two_objects")
     assert e.positions.shape == (400, 2, 3)
-    assert torch.equal(
-        e.goals[0], torch.tensor([[-10.0, 50.0, 20.0], [110.0, 50.0, 20.0]], dtype=e.goals.dtype)
-    )
+    assert torch.equal(e.goals[0], torch.tensor([[-10.0, 50.0, 20.0], [110.0, 50.0, 20.0]], dtype=e.goals.dtype))
     assert ((e.positions[:, 0] - e.positions[:, 1]).norm(dim=-1) >= 20.0).all()
 
 

@@ -15,9 +15,7 @@ from models.controller import RecurrentConvController
 from models.tasks import get_task
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-TINY = dict(
-    resolution=8, min_steps=12, max_steps=20, backprop_steps=12, batch_size=2, progress=False, init_from=None
-)
+TINY = dict(resolution=8, min_steps=12, max_steps=20, backprop_steps=12, batch_size=2, progress=False, init_from=None)
 
 
 def read_log(run_dir):
