@@ -106,19 +106,21 @@ class SimulatedViewers:
                 self.frames[index] += 1
 
 
+# Headless Chromium as this machine runs it: no sandbox (root), no GPU, none of its background network calls.
+CHROMIUM_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
+
+
 class ChromiumViewers:
     """`count` tabs of headless Chromium (Debian's `chromium`) showing the viewer: real WebGL (software) load."""
-
-    ARGS = [
-        "--headless",
-        "--no-sandbox",
-        "--disable-gpu",
-        "--disable-quic",
-        "--no-first-run",
-        "--disable-background-networking",
-        "--disable-component-update",
-        "--disable-sync",
-    ]
 
     def __init__(self, url: str, count: int = 1, executable: str = "/usr/bin/chromium"):
         self.url, self.count, self.executable = url, count, executable
@@ -129,7 +131,7 @@ class ChromiumViewers:
 
         self._playwright = sync_playwright().start()
         try:
-            self._browser = self._playwright.chromium.launch(executable_path=self.executable, args=self.ARGS)
+            self._browser = self._playwright.chromium.launch(executable_path=self.executable, args=CHROMIUM_ARGS)
             for _ in range(self.count):
                 page = self._browser.new_page(viewport={"width": 1280, "height": 800})
                 page.goto(self.url)

@@ -12,21 +12,12 @@ import pytest
 from PIL import Image
 
 import models
+from app.bench import CHROMIUM_ARGS
 from app.play import Playground, PlaygroundConfig
 from app.record import record_episode
 from app.world_runner import WorldRunner
 
 ARTIFACTS = pathlib.Path(__file__).resolve().parent.parent / "test-artifacts"
-CHROMIUM_ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
 
 
 def untrained(name: str) -> models.RecurrentConvController:

@@ -1,6 +1,6 @@
 import torch
-
 from helpers import UNDER_CENTRE, at, pattern, world
+
 from sim.rollout import rollout
 
 
