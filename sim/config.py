@@ -34,9 +34,10 @@ class SimConfig:
     inlet_fraction: float = 0.6
     """Inlet side as a fraction of the tile side (12.5 units for 8 tiles): 0.6 gives 7.5 x 7.5 inlets."""
     max_emitter_speed: float = 5.0
-    """Inflow speed [units / time] at output 1. Calibrated at 32^3 with gravity 0.03: the four emitters under a
-    resting sphere at full output throw it above z = 70, at 0.6 they hold it hovering near z = 20, and at 0.5
-    it settles back onto the table. The jet's CFL number (0.8 at 32^3) keeps advection on its fast path."""
+    """Inflow speed [units / time] at output 1. Calibrated with gravity 0.03 (``python -m sim.calibrate``): the four
+    emitters under a resting sphere at full output throw it above z = 80 at 32^3 (z = 31 at 16^3); at a steady 0.5
+    they hold it floating just above the table (z = 10.8 at 32^3, 13.7 at 16^3, after 300 steps). The jet's CFL
+    number (0.8 at 32^3) keeps advection on its fast path."""
 
     sphere_radius: float = 10.0
     """Sphere radius [units], the paper's."""
@@ -47,7 +48,7 @@ class SimConfig:
     """Downward acceleration of the spheres [units / time^2], net of buoyancy. The fluid's own weight is a
     hydrostatic pressure that open boundaries at p = 0 would turn into spurious flow, so it is left out of the
     fluid (it does not move an incompressible fluid of uniform density). A sphere released at z = 30 would land
-    after 73 steps in vacuum; the fluid's added mass and drag make it about 100."""
+    after 73 steps in vacuum; the fluid's added mass and drag make it 99 (32^3) to 102 (16^3)."""
     soft_width: float = 1.0
     """Width of the sphere's soft boundary [cells]: the volume fraction ramps from 1 to 0 over this distance,
     which keeps the coupling differentiable in the sphere's position."""

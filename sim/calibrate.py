@@ -1,0 +1,68 @@
+"""The calibration numbers quoted in SimConfig and the README: ``python -m sim.calibrate --resolutions 16 32``.
+
+Free fall from z = 30 with every emitter off; the four emitters under a resting, centred sphere at full output
+(highest z reached in 200 steps); the same four at a steady 0.5 and 0.6 starting from z = 30 (z after 300 steps);
+and a lopsided pattern, the four emitters just on the sphere's -x side at full output (x moved in 200 steps).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from sim.config import SimConfig
+from sim.world import World
+
+UNDER_CENTRE = [(3, 3), (3, 4), (4, 3), (4, 4)]
+LOPSIDED = [(2, 3), (2, 4), (3, 3), (3, 4)]
+
+
+def _pattern(cells, value: float) -> torch.Tensor:
+    outputs = torch.zeros(1, 8, 8)
+    for i, j in cells:
+        outputs[0, i, j] = value
+    return outputs
+
+
+def _trajectory(world: World, start, outputs: torch.Tensor, steps: int) -> torch.Tensor:
+    state = world.reset(torch.tensor(start).view(1, 1, 3))
+    positions = []
+    with torch.no_grad():
+        for _ in range(steps):
+            state = world.step(state, outputs)
+            positions.append(state.positions[0, 0])
+    return torch.stack(positions)  # [steps, 3]
+
+
+def calibrate(resolution: int) -> dict:
+    world = World(SimConfig(resolution=resolution, smoke=False))
+    radius = world.cfg.sphere_radius
+    fall = _trajectory(world, [50.0, 50.0, 30.0], _pattern([], 0.0), 200)[:, 2]
+    landed = (fall <= radius + 1e-4).nonzero()
+    lift = _trajectory(world, [50.0, 50.0, radius], _pattern(UNDER_CENTRE, 1.0), 200)[:, 2]
+    hover = {
+        level: float(_trajectory(world, [50.0, 50.0, 30.0], _pattern(UNDER_CENTRE, level), 300)[-1, 2])
+        for level in (0.5, 0.6)
+    }
+    push = _trajectory(world, [50.0, 50.0, radius], _pattern(LOPSIDED, 1.0), 200)[-1, 0] - 50
+    return {
+        "resolution": resolution,
+        "free_fall_landing_step": int(landed[0]) + 1 if len(landed) else None,
+        "full_output_max_z": float(lift.max()),
+        "hover_z_after_300": hover,
+        "lopsided_push_x_200": float(push),
+    }
+
+
+def main(resolutions: tuple[int, ...] = (16, 32)) -> list[dict]:
+    """Print the calibration numbers at each resolution."""
+    torch.set_num_threads(1)
+    rows = [calibrate(n) for n in resolutions]
+    for row in rows:
+        print(row)
+    return rows
+
+
+if __name__ == "__main__":
+    import tyro
+
+    tyro.cli(main)
