@@ -24,22 +24,6 @@ def face_shape(resolution: int, axis: int) -> tuple[int, int, int]:
     return tuple(shape)
 
 
-def face_points(resolution: int, cell_size: float, axis: int, device, dtype) -> torch.Tensor:
-    """Positions [*face_shape, 3] of the faces normal to ``axis`` in domain units."""
-    coords = []
-    for a in AXES:
-        n = resolution + 1 if a == axis else resolution
-        offset = 0.0 if a == axis else 0.5
-        coords.append((torch.arange(n, device=device, dtype=dtype) + offset) * cell_size)
-    return torch.stack(torch.meshgrid(*coords, indexing="ij"), dim=-1)
-
-
-def cell_points(resolution: int, cell_size: float, device, dtype) -> torch.Tensor:
-    """Positions [N, N, N, 3] of the cell centres in domain units."""
-    c = (torch.arange(resolution, device=device, dtype=dtype) + 0.5) * cell_size
-    return torch.stack(torch.meshgrid(c, c, c, indexing="ij"), dim=-1)
-
-
 def divergence(velocity: tuple[torch.Tensor, torch.Tensor, torch.Tensor], cell_size: float) -> torch.Tensor:
     """Net outflow per unit volume of each cell [B, N, N, N] [1 / time]."""
     vx, vy, vz = velocity
