@@ -1,6 +1,6 @@
 """The ``fluid-streams`` command: one entry point, a sub-command per tool.
 
-fluid-streams bench | train | eval | play | record | bench-play  [options]   (--help on each)
+fluid-streams bench | train | eval | play | record | bench-play | bench-policy  [options]   (--help on each)
 """
 
 from __future__ import annotations
@@ -18,12 +18,13 @@ COMMANDS = {
     "play": ("app.play", "start the browser playground (viser + JSON API)"),
     "record": ("app.record", "record an episode to MP4 without a browser"),
     "bench-play": ("app.bench", "benchmark the playground's step and scene rates"),
+    "bench-policy": ("models.bench", "benchmark the controller's cost at several sizes"),
 }
 
 
 def usage() -> str:
     lines = ["usage: fluid-streams COMMAND [options]", "", "commands:"]
-    lines += [f"  {name:<11} {summary}" for name, (_, summary) in COMMANDS.items()]
+    lines += [f"  {name:<13} {summary}" for name, (_, summary) in COMMANDS.items()]
     lines += ["", "Run `fluid-streams COMMAND --help` for a command's options."]
     return "\n".join(lines)
 
