@@ -1,0 +1,33 @@
+"""The training-log summary: cost and learning curve from a hand-made metrics.jsonl."""
+
+import json
+
+import pytest
+
+from models import training_log
+
+
+def _write_log(path, rows):
+    path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+
+
+def test_summary_of_a_hand_made_log(tmp_path):
+    rows = [{"iteration": i, "final_distance": float(40 - i), "seconds": 2.0} for i in range(4)]
+    rows.append({"iteration": 3, "final_distance": 30.0, "seconds": 4.0})  # a resumed run replays iteration 3
+    _write_log(tmp_path / "metrics.jsonl", rows)
+    summary = training_log.main(run_dir=tmp_path, block=2, out=tmp_path / "curve.png")
+    assert summary["iterations"] == 4
+    assert summary["total_hours"] == pytest.approx((2 + 2 + 2 + 4) / 3600)
+    assert [c["final_distance_median"] for c in summary["curve"]] == [39.5, 34.0]
+    assert (tmp_path / "curve.png").stat().st_size > 1000
+
+
+def test_bad_logs_are_clear_errors(tmp_path):
+    with pytest.raises(ValueError, match="no training log"):
+        training_log.read_log(tmp_path / "missing.jsonl")
+    (tmp_path / "metrics.jsonl").write_text('{"iteration": 0, "final_distance": 1, "seconds": 1}\nnot json\n')
+    with pytest.raises(ValueError, match="metrics.jsonl:2 is not a training record"):
+        training_log.read_log(tmp_path / "metrics.jsonl")
+    (tmp_path / "metrics.jsonl").write_text("\n")
+    with pytest.raises(ValueError, match="empty"):
+        training_log.summarise(training_log.read_log(tmp_path / "metrics.jsonl"))
