@@ -1,6 +1,6 @@
 """The ``fluid-streams`` command: one entry point, a sub-command per tool.
 
-fluid-streams bench | train | eval | play | record | bench-play | bench-policy | train-log  [options]   (--help on each)
+fluid-streams COMMAND [options]   (`fluid-streams --help` lists the commands, `COMMAND --help` their options)
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ COMMANDS = {
     "play": ("app.play", "start the browser playground (viser + JSON API)"),
     "record": ("app.record", "record an episode to MP4 without a browser"),
     "bench-play": ("app.bench", "benchmark the playground's step and scene rates"),
+    "results": ("models.results_table", "the results table (paper, targets, ours) from results/*/metrics.json"),
     "train-log": ("models.training_log", "summarise a training run: cost and learning curve"),
     "bench-policy": ("models.bench", "benchmark the controller's cost at several sizes"),
 }

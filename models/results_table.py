@@ -1,0 +1,114 @@
+"""The README's results table from the evaluations: ``fluid-streams results``.
+
+Reads results/<task>/metrics.json (written by ``fluid-streams eval``) for every task and prints, beside the
+paper's numbers and our targets, what was measured and whether each target is met. A task not yet evaluated
+reads "not evaluated"; nothing in the table is typed in by hand but the paper's numbers and the targets.
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+
+from models.evaluate import RESULTS_DIR
+
+PAPER = {
+    "keep": "all trajectories but one within 5 units",
+    "keep_wind": "qualitative",
+    "move": "median final distance 4.0, median excess 1.3%",
+    "move_wind": "median 6.7, excess 14.4%",
+    "two_objects": "both reach their side (qualitative)",
+    "energy": "volume 0.32 -> 0.05, mean distance 3.32 -> 4.74",
+}
+TARGET = {
+    "keep": "100% within 5 for 600 steps",
+    "keep_wind": "-",
+    "move": "median <= 3.0, excess <= 1.3%",
+    "move_wind": "median <= 5.0, excess <= 10%",
+    "two_objects": ">= 95% of episodes",
+    "energy": "volume cut >= 70%, mean distance <= 1.5x move's",
+}
+
+
+def _read(results_dir: pathlib.Path, task: str) -> dict | None:
+    path = results_dir / task / "metrics.json"
+    if not path.exists():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except ValueError as err:
+        raise ValueError(f"{path} is not valid JSON: {err}") from err
+
+
+def describe(task: str, summary: dict) -> str:
+    """One cell: the measured numbers of one task at one episode length."""
+    final = summary["final_distance"]
+    parts = [f"median {final['median']:.1f}, mean {final['mean']:.1f}, p90 {final['p90']:.1f}"]
+    if "within_5_every_step" in summary:
+        parts.append(f"within 5 at every step {100 * summary['within_5_every_step']:.0f}%")
+    else:
+        parts.append(f"within 5 {100 * summary['within_5_final']:.0f}%")
+    if "path_excess_percent" in summary and summary["path_excess_percent"]["median"] is not None:
+        parts.append(f"excess {summary['path_excess_percent']['median']:.1f}%")
+    if "on_their_sides" in summary:
+        parts.append(f"both on their side {100 * summary['on_their_sides']:.0f}%")
+    parts.append(f"volume {summary['emitted_volume_mean']:.2f}")
+    return "; ".join(parts)
+
+
+def target_met(task: str, summary: dict, move_summary: dict | None) -> str:
+    """'yes' / 'no' for the task's target at 600 steps; '-' where it has none or needs another task's numbers."""
+    final = summary["final_distance"]
+    excess = summary.get("path_excess_percent", {}).get("median")
+    if task == "keep":
+        met = summary["within_5_every_step"] >= 1.0
+    elif task == "move":
+        met = final["median"] <= 3.0 and excess is not None and excess <= 1.3
+    elif task == "move_wind":
+        met = final["median"] <= 5.0 and excess is not None and excess <= 10.0
+    elif task == "two_objects":
+        met = summary["on_their_sides"] >= 0.95
+    elif task == "energy" and move_summary is not None:
+        cut = 1 - summary["emitted_volume_mean"] / move_summary["emitted_volume_mean"]
+        met = cut >= 0.70 and final["mean"] <= 1.5 * move_summary["final_distance"]["mean"]
+    else:
+        return "-"
+    return "yes" if met else "no"
+
+
+def table(results_dir: pathlib.Path = RESULTS_DIR, steps: int = 600, long_steps: int = 1200) -> str:
+    lines = [
+        f"| task | paper | target | policy (iterations) | ours, {steps} steps | ours, {long_steps} steps | met |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    move = _read(results_dir, "move")
+    move_summary = move.get(f"steps_{steps}") if move else None
+    for task in PAPER:
+        result = _read(results_dir, task)
+        if result is None:
+            lines.append(f"| {task} | {PAPER[task]} | {TARGET[task]} | - | not evaluated | not evaluated | - |")
+            continue
+        short, long = result.get(f"steps_{steps}"), result.get(f"steps_{long_steps}")
+        iterations = result.get("policy_training", {}).get("iterations", "?")
+        cells = [describe(task, s) if s else "-" for s in (short, long)]
+        met = target_met(task, short, move_summary) if short else "-"
+        lines.append(
+            f"| {task} | {PAPER[task]} | {TARGET[task]} | {result['policy']} ({iterations}) | "
+            f"{cells[0]} | {cells[1]} | {met} |"
+        )
+    return "\n".join(lines)
+
+
+def main(results_dir: pathlib.Path = RESULTS_DIR) -> None:
+    """Print the results table (markdown) from results/<task>/metrics.json.
+
+    Args:
+        results_dir: the folder holding one sub-folder per evaluated task.
+    """
+    print(table(results_dir))
+
+
+if __name__ == "__main__":
+    import tyro
+
+    tyro.cli(main)

@@ -1,0 +1,51 @@
+"""The results table reads the evaluations' metrics files and judges each target from the numbers."""
+
+import json
+
+import pytest
+
+from models import results_table
+
+
+def _summary(median, mean=None, excess=None, volume=0.3, **extra):
+    summary = {
+        "final_distance": {"median": median, "mean": mean or median, "p90": 2 * median, "count": 100},
+        "within_5_final": 0.5,
+        "emitted_volume_mean": volume,
+        **extra,
+    }
+    if excess is not None:
+        summary["path_excess_percent"] = {"median": excess, "mean": excess, "p90": excess, "count": 100}
+    return summary
+
+
+def _write(root, task, summary, iterations=2000):
+    (root / task).mkdir(parents=True)
+    result = {"policy": "move", "policy_training": {"iterations": iterations}, "steps_600": summary}
+    (root / task / "metrics.json").write_text(json.dumps(result))
+
+
+def test_targets_are_judged_from_the_measured_numbers(tmp_path):
+    _write(tmp_path, "move", _summary(2.5, mean=3.0, excess=1.0, volume=0.30))
+    _write(tmp_path, "move_wind", _summary(4.0, excess=12.0))  # excess above 10%: not met
+    _write(tmp_path, "keep", _summary(1.0, within_5_every_step=0.99))
+    _write(tmp_path, "energy", _summary(3.5, mean=4.4, excess=2.0, volume=0.08))  # cut 73%, 1.47x the mean
+    rows = {line.split(" | ")[0].strip("| "): line for line in results_table.table(tmp_path).splitlines()[2:]}
+    assert rows["move"].endswith("| yes |")
+    assert rows["move_wind"].endswith("| no |")
+    assert rows["keep"].endswith("| no |") and "within 5 at every step 99%" in rows["keep"]
+    assert rows["energy"].endswith("| yes |")
+    assert "not evaluated" in rows["two_objects"]
+
+
+def test_two_objects_share(tmp_path):
+    _write(tmp_path, "two_objects", _summary(30.0, excess=5.0, on_their_sides=0.96))
+    assert "both on their side 96%" in results_table.table(tmp_path)
+    assert results_table.target_met("two_objects", _summary(30.0, on_their_sides=0.9), None) == "no"
+
+
+def test_corrupt_metrics_file_is_a_clear_error(tmp_path):
+    (tmp_path / "move").mkdir()
+    (tmp_path / "move" / "metrics.json").write_text("{not json")
+    with pytest.raises(ValueError, match="move/metrics.json is not valid JSON"):
+        results_table.table(tmp_path)
