@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import pathlib
 import time
@@ -48,6 +49,7 @@ class TrainConfig:
     max_steps: int = 280  # longest episode, steps (the length is uniform in [min_steps, max_steps])
     backprop_steps: int = 80  # truncated BPTT: gradients flow through the last this many steps
     lr: float = 1e-3  # Adam learning rate (the paper: stable in [1e-4, 1e-3])
+    lr_final: float | None = None  # cosine decay to this at the last iteration (of `iterations`); None: constant lr
     grad_clip: float = 1.0  # max global gradient norm
     beta: float | None = None  # energy weight; None: the task's (0.001, energy 0.02)
     episodes: str = "train"  # "train": the task's training mix of starts and winds; "eval": its evaluated
@@ -94,6 +96,14 @@ def _episode_loss(policy, world: sim.World, scenario: Scenario, cfg: TrainConfig
     final = ((state.positions - goals) ** 2).sum(dim=(1, 2))  # [B]
     loss = (final + path / window + beta * energy).mean()
     return loss, (state.positions - goals).detach().norm(dim=-1)
+
+
+def learning_rate(cfg: TrainConfig, iteration: int) -> float:
+    """The learning rate of an iteration: cfg.lr, or a cosine from cfg.lr down to cfg.lr_final."""
+    if cfg.lr_final is None:
+        return cfg.lr
+    progress = iteration / max(cfg.iterations - 1, 1)
+    return cfg.lr_final + (cfg.lr - cfg.lr_final) * 0.5 * (1 + math.cos(math.pi * progress))
 
 
 def _seed_iteration(seed: int, rank: int, iteration: int, generator: torch.Generator):
@@ -276,6 +286,8 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
             )
         _seed_iteration(cfg.seed, rank, iteration, generator)
         loss, distance = _episode_loss(model, worlds[resolution], scenario, cfg, beta, generator, device)
+        for group in optimizer.param_groups:
+            group["lr"] = learning_rate(cfg, iteration)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()  # DDP averages the gradients over processes here
         grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)
@@ -286,6 +298,7 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
             "loss": loss.item(),
             "final_distance": distance.mean().item(),
             "grad_norm": grad_norm.item(),
+            "lr": optimizer.param_groups[0]["lr"],
             "resolution": resolution,
             "seconds": round(time.monotonic() - began, 3),
         }
@@ -312,6 +325,7 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
                             "batch_size": cfg.batch_size * world_size,
                             "beta": beta,
                             "lr": cfg.lr,
+                            "lr_final": cfg.lr_final,
                             "seed": cfg.seed,
                             "sim": dataclasses.asdict(sim_cfg),
                         },

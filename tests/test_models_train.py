@@ -71,6 +71,13 @@ def test_resume_continues_exactly(tmp_path):
     assert strip(read_log(straight)) == strip(read_log(split))
 
 
+def test_cosine_learning_rate_decays_from_lr_to_lr_final(tmp_path):
+    config = train.TrainConfig(iterations=3, run_dir=str(tmp_path), lr=1e-3, lr_final=1e-4, **TINY)
+    train.main("move", config)
+    assert [r["lr"] for r in read_log(tmp_path)] == pytest.approx([1e-3, 5.5e-4, 1e-4])
+    assert train.learning_rate(train.TrainConfig(lr=2e-3), 1500) == 2e-3  # no lr_final: constant
+
+
 def test_resume_rejects_a_corrupt_checkpoint(tmp_path):
     (tmp_path / "checkpoint.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match="checkpoint.pt is corrupt"):
