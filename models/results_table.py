@@ -89,7 +89,10 @@ def table(results_dir: pathlib.Path = RESULTS_DIR, steps: int = 600, long_steps:
             lines.append(f"| {task} | {PAPER[task]} | {TARGET[task]} | - | not evaluated | not evaluated | - |")
             continue
         short, long = result.get(f"steps_{steps}"), result.get(f"steps_{long_steps}")
-        iterations = result.get("policy_training", {}).get("iterations", "?")
+        training = result.get("policy_training", {})
+        iterations = training.get("iterations", "?")
+        if training.get("init_from"):
+            iterations = f"{iterations} after {training['init_from']}"
         cells = [describe(task, s) if s else "-" for s in (short, long)]
         met = target_met(task, short, move_summary) if short else "-"
         lines.append(

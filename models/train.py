@@ -326,6 +326,7 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
                             "beta": beta,
                             "lr": cfg.lr,
                             "lr_final": cfg.lr_final,
+                            "init_from": init_from,
                             "seed": cfg.seed,
                             "sim": dataclasses.asdict(sim_cfg),
                         },

@@ -19,9 +19,10 @@ def _summary(median, mean=None, excess=None, volume=0.3, **extra):
     return summary
 
 
-def _write(root, task, summary, iterations=2000):
+def _write(root, task, summary, iterations=2000, init_from=None):
     (root / task).mkdir(parents=True)
-    result = {"policy": "move", "policy_training": {"iterations": iterations}, "steps_600": summary}
+    training = {"iterations": iterations, "init_from": init_from}
+    result = {"policy": "move", "policy_training": training, "steps_600": summary}
     (root / task / "metrics.json").write_text(json.dumps(result))
 
 
@@ -29,12 +30,13 @@ def test_targets_are_judged_from_the_measured_numbers(tmp_path):
     _write(tmp_path, "move", _summary(2.5, mean=3.0, excess=1.0, volume=0.30))
     _write(tmp_path, "move_wind", _summary(4.0, excess=12.0))  # excess above 10%: not met
     _write(tmp_path, "keep", _summary(1.0, within_5_every_step=0.99))
-    _write(tmp_path, "energy", _summary(3.5, mean=4.4, excess=2.0, volume=0.08))  # cut 73%, 1.47x the mean
+    energy = _summary(3.5, mean=4.4, excess=2.0, volume=0.08)  # volume cut 73%, 1.47x move's mean distance
+    _write(tmp_path, "energy", energy, iterations=2000, init_from="move")
     rows = {line.split(" | ")[0].strip("| "): line for line in results_table.table(tmp_path).splitlines()[2:]}
     assert rows["move"].endswith("| yes |")
     assert rows["move_wind"].endswith("| no |")
     assert rows["keep"].endswith("| no |") and "within 5 at every step 99%" in rows["keep"]
-    assert rows["energy"].endswith("| yes |")
+    assert rows["energy"].endswith("| yes |") and "(2000 after move)" in rows["energy"]
     assert "not evaluated" in rows["two_objects"]
 
 
