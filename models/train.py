@@ -327,6 +327,8 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
                             "lr": cfg.lr,
                             "lr_final": cfg.lr_final,
                             "init_from": init_from,
+                            "episode_steps": [cfg.min_steps, cfg.max_steps],
+                            "backprop_steps": cfg.backprop_steps,
                             "seed": cfg.seed,
                             "sim": dataclasses.asdict(sim_cfg),
                         },
