@@ -138,6 +138,7 @@ class PlaygroundScene:
         )
         self._spheres: list = []
         self._goals: list = []
+        self._world_goals: list = []  # per sphere, the goal of the last snapshot drawn
         self._markers: list = []
         self._trails: list = []
 
@@ -180,6 +181,7 @@ class PlaygroundScene:
                 )
             )
         self._spheres, self._goals, self._markers, self._trails = spheres, goals, markers, trails
+        self._world_goals = [goal.copy() for goal in snapshot.goals]
 
     def _goal_callback(self, index: int) -> Callable:
         def on_goal_moved(event: viser.TransformControlsEvent) -> None:
@@ -242,9 +244,12 @@ class PlaygroundScene:
         self.emitters.batched_colors = slices.to_rgb(snapshot.outputs.reshape(-1), EMITTER_COLORMAP)
         for k in range(snapshot.num_spheres):
             self._spheres[k].position = snapshot.positions[k]
-            gizmo = self._goals[k]
-            if k not in self._dragging and not np.allclose(gizmo.position, snapshot.goals[k], atol=1e-6):
-                gizmo.position = snapshot.goals[k]
+            # The gizmo follows goals the world changed itself (reset, random goal, the API); comparing with the
+            # last snapshot, not with the gizmo, keeps a snapshot taken just before a drag from undoing it.
+            if not np.allclose(self._world_goals[k], snapshot.goals[k], atol=1e-6):
+                self._world_goals[k] = snapshot.goals[k].copy()
+                if k not in self._dragging:
+                    self._goals[k].position = snapshot.goals[k]
             trail = history.positions[:, k] if len(history.steps) >= 2 else None
             if trail is not None:
                 self._trails[k].points = np.stack([trail[:-1], trail[1:]], axis=1).astype(np.float32)

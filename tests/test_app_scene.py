@@ -80,6 +80,9 @@ def test_viewer_connects_drags_a_goal_and_leaves(playground):
         assert wait_for(lambda: np.allclose(playground.runner.snapshot().goals[0], [15.0, 85.0, 15.0]))
         gizmo = playground.scene._goals[0]
         assert np.allclose(gizmo.position, [15.0, 85.0, 15.0])  # the gizmo was clamped too
+        sent = playground.loop.frames_sent
+        assert wait_for(lambda: playground.loop.frames_sent > sent + 2)
+        assert np.allclose(gizmo.position, [15.0, 85.0, 15.0])  # and no later frame moved it back
     assert wait_for(lambda: len(server.get_clients()) == 0)
 
     sent = playground.loop.frames_sent
