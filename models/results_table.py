@@ -40,7 +40,7 @@ def _read(results_dir: pathlib.Path, task: str) -> dict | None:
         raise ValueError(f"{path} is not valid JSON: {err}") from err
 
 
-def describe(task: str, summary: dict) -> str:
+def describe(summary: dict) -> str:
     """One cell: the measured numbers of one task at one episode length."""
     final = summary["final_distance"]
     parts = [f"median {final['median']:.1f}, mean {final['mean']:.1f}, p90 {final['p90']:.1f}"]
@@ -93,7 +93,7 @@ def table(results_dir: pathlib.Path = RESULTS_DIR, steps: int = 600, long_steps:
         iterations = training.get("iterations", "?")
         if training.get("init_from"):
             iterations = f"{iterations} after {training['init_from']}"
-        cells = [describe(task, s) if s else "-" for s in (short, long)]
+        cells = [describe(s) if s else "-" for s in (short, long)]
         met = target_met(task, short, move_summary) if short else "-"
         lines.append(
             f"| {task} | {PAPER[task]} | {TARGET[task]} | {result['policy']} ({iterations}) | "
