@@ -58,6 +58,7 @@ class TrainConfig:
     threads: int = 1  # torch CPU threads per process (1 measured fastest on the 2-core machine)
     run_dir: str = ""  # checkpoints and logs; "" -> runs/<task>
     checkpoint_minutes: float = 5.0  # wall time between checkpoints (one is also written at the end)
+    stop_at: int | None = None  # end this invocation after this iteration, with a checkpoint (resume later)
     resume: bool = False  # continue from run_dir/checkpoint.pt with its config (see RESUME_OVERRIDES)
     init_from: str | None = "task"  # pretrained policy to start from; "task": the task's (energy: move)
     export: str | None = None  # also save the policy to models/pretrained/<export>/ at every checkpoint
@@ -161,7 +162,7 @@ def _load_checkpoint(path: pathlib.Path) -> dict:
 
 # What a resumed run may change: how long it runs and how it reports; everything else is the checkpoint's.
 RESUME_OVERRIDES = (
-    "iterations",
+    "stop_at",
     "device",
     "threads",
     "run_dir",
@@ -273,7 +274,8 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
     )
     last_checkpoint = time.monotonic()
     record: dict = {}
-    for iteration in range(start, cfg.iterations):
+    end = cfg.iterations if cfg.stop_at is None else min(cfg.stop_at, cfg.iterations)
+    for iteration in range(start, end):
         began = time.monotonic()
         final_stage = iteration >= cfg.iterations - cfg.final_iterations
         resolution = cfg.final_resolution if final_stage else cfg.resolution
@@ -310,7 +312,7 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
             if tb is not None:
                 for key in ("loss", "final_distance", "grad_norm"):
                     tb.add_scalar(key, record[key], iteration)
-            done = iteration + 1 == cfg.iterations
+            done = iteration + 1 == end
             if done or time.monotonic() - last_checkpoint > 60 * cfg.checkpoint_minutes:
                 sim_cfg = worlds[resolution].cfg
                 _save_checkpoint(checkpoint_path, policy, optimizer, iteration + 1, cfg, task, sim_cfg)

@@ -59,10 +59,11 @@ def test_training_at_16_lowers_the_loss(tmp_path):
 def test_resume_continues_exactly(tmp_path):
     straight, split = tmp_path / "straight", tmp_path / "split"
     train.main("move", train.TrainConfig(iterations=3, run_dir=str(straight), **TINY))
-    train.main("move", train.TrainConfig(iterations=2, run_dir=str(split), **TINY))
-    # A resumed run takes its settings from the checkpoint, not from these (different) flags.
+    train.main("move", train.TrainConfig(iterations=3, stop_at=2, run_dir=str(split), **TINY))
+    assert torch.load(split / "checkpoint.pt", weights_only=True)["iteration"] == 2
+    # A resumed run takes its settings, its length included, from the checkpoint, not from these flags.
     changed = {**TINY, "batch_size": 1, "lr": 0.1}
-    train.main("move", train.TrainConfig(iterations=3, run_dir=str(split), resume=True, **changed))
+    train.main("move", train.TrainConfig(iterations=5, run_dir=str(split), resume=True, **changed))
     a = torch.load(straight / "checkpoint.pt", weights_only=True)
     b = torch.load(split / "checkpoint.pt", weights_only=True)
     assert a["iteration"] == b["iteration"] == 3
