@@ -88,6 +88,10 @@ def plot_figures(out_dir: pathlib.Path, positions, goals, kind: str, title: str,
     for b in range(min(samples, positions.shape[0])):
         for k in range(positions.shape[2]):
             ax.plot(dist[b, :, k], color=colours[b], lw=1)
+    per_sphere = dist.permute(0, 2, 1).reshape(-1, dist.shape[1]).double()  # [B * K, T+1]
+    median = torch.quantile(per_sphere, 0.5, dim=0)
+    ax.plot(median, color="k", lw=2.5, label=f"median of all {dist.shape[0]} episodes")
+    ax.legend()
     if kind == "keep":
         ax.axhline(metrics.WITHIN, color="k", ls=":", lw=1)
     ax.set(xlabel="step", ylabel="distance to goal", title=f"{title}: deviation over time")

@@ -29,6 +29,21 @@ def max_distance(positions: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
     return distances(positions, goals).amax(dim=1)
 
 
+def closest_distance(positions: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
+    """[B, K]: the smallest distance to the goal over the episode (how close it came before any drift)."""
+    return distances(positions, goals).amin(dim=1)
+
+
+def median_distance_by_step(positions: torch.Tensor, goals: torch.Tensor, every: int = 50) -> dict[str, float]:
+    """Median distance (over episodes and spheres) at every `every`-th step and the last: the course of a run.
+
+    Keyed by the step as a string, as JSON keeps it.
+    """
+    dist = distances(positions, goals).double()  # [B, T+1, K]
+    steps = sorted({*range(0, dist.shape[1], every), dist.shape[1] - 1})
+    return {str(step): torch.quantile(dist[:, step].flatten(), 0.5).item() for step in steps}
+
+
 def path_excess_percent(positions: torch.Tensor, min_straight: float = 1.0) -> torch.Tensor:
     """[B, K]: 100 * (path length / straight-line distance from first to last point - 1).
 
@@ -74,6 +89,8 @@ def summarise(positions: torch.Tensor, goals: torch.Tensor, outputs: torch.Tenso
         "steps": positions.shape[1] - 1,
         "final_distance": _stats(final.flatten()),
         "within_5_final": (final < WITHIN).all(dim=1).double().mean().item(),
+        "closest_distance": _stats(closest_distance(positions, goals).flatten()),
+        "median_distance_by_step": median_distance_by_step(positions, goals),
         "emitted_volume_mean": emitted_volume(outputs).mean().item(),
     }
     if task_kind == "keep":

@@ -28,6 +28,10 @@ def test_final_and_max_distance():
     traj = path([0, 0, 10], [3, 4, 22], [3, 4, 13])
     assert metrics.final_distance(traj, goal).item() == pytest.approx(3.0)
     assert metrics.max_distance(traj, goal).item() == pytest.approx(12.0)
+    assert metrics.closest_distance(traj, goal).item() == pytest.approx(3.0)
+    reach_then_drift = path([0, 0, 10], [3, 4, 10], [3, 4, 10], [3, 4, 20])
+    assert metrics.closest_distance(reach_then_drift, goal).item() == pytest.approx(0.0)
+    assert metrics.final_distance(reach_then_drift, goal).item() == pytest.approx(10.0)
     assert metrics.distances(traj, goal).shape == (1, 3, 1)
 
 
@@ -53,3 +57,5 @@ def test_summaries():
     move = metrics.summarise(positions, goals, outputs, "move")
     assert move["path_excess_percent"]["median"] == pytest.approx(100 * (42 / 30 - 1) / 2)
     assert move["final_distance"]["p90"] == 0.0 and move["steps"] == 3
+    assert move["median_distance_by_step"] == {"0": 30.0, "3": 0.0}  # every 50 steps and the last
+    assert metrics.median_distance_by_step(positions, goals, every=2) == {"0": 30.0, "2": 3.0, "3": 0.0}
