@@ -253,6 +253,8 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
         policy.load_state_dict(checkpoint["policy"])
         optimizer.load_state_dict(checkpoint["optimizer"])
         start = int(checkpoint["iteration"])
+    if cfg.stop_at is not None and cfg.stop_at <= start:
+        raise ValueError(f"stop_at {cfg.stop_at} is not after iteration {start}, where this run stands")
     model = policy
     if world_size > 1:
         model = torch.nn.parallel.DistributedDataParallel(

@@ -61,6 +61,8 @@ def test_resume_continues_exactly(tmp_path):
     train.main("move", train.TrainConfig(iterations=3, run_dir=str(straight), **TINY))
     train.main("move", train.TrainConfig(iterations=3, stop_at=2, run_dir=str(split), **TINY))
     assert torch.load(split / "checkpoint.pt", weights_only=True)["iteration"] == 2
+    with pytest.raises(ValueError, match="stop_at 2 is not after iteration 2"):
+        train.main("move", train.TrainConfig(stop_at=2, run_dir=str(split), resume=True, **TINY))
     # A resumed run takes its settings, its length included, from the checkpoint, not from these flags.
     changed = {**TINY, "batch_size": 1, "lr": 0.1}
     train.main("move", train.TrainConfig(iterations=5, run_dir=str(split), resume=True, **changed))
