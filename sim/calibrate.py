@@ -2,7 +2,9 @@
 
 Free fall from z = 30 with every emitter off; the four emitters under a resting, centred sphere at full output
 (highest z reached in 200 steps); the same four at a steady 0.5 and 0.6 starting from z = 30 (z after 300 steps);
-and a lopsided pattern, the four emitters just on the sphere's -x side at full output (x moved in 200 steps).
+a lopsided pattern, the four emitters just on the sphere's -x side at full output (x moved in 200 steps); and
+the four under the centre at 0.6 with the sphere starting 1 or 4 units off centre in x at z = 30 (its x offset
+every 50 steps), which shows whether the jets' sideways push restores a hovering sphere or throws it out.
 """
 
 from __future__ import annotations
@@ -33,6 +35,17 @@ def _trajectory(world: World, start, outputs: torch.Tensor, steps: int) -> torch
     return torch.stack(positions)  # [steps, 3]
 
 
+OFF_CENTRE_STEPS = 300
+OFF_CENTRE_EVERY = 50
+
+
+def _off_centre_offsets(world: World, offset: float) -> list[float]:
+    """x offset from the centre of UNDER_CENTRE at 0.6, every OFF_CENTRE_EVERY steps (the first: the start)."""
+    x = _trajectory(world, [50.0 + offset, 50.0, 30.0], _pattern(UNDER_CENTRE, 0.6), OFF_CENTRE_STEPS)[:, 0]
+    x = torch.cat([torch.tensor([50.0 + offset]), x])
+    return [round(float(v) - 50, 2) for v in x[::OFF_CENTRE_EVERY]]
+
+
 def calibrate(resolution: int) -> dict:
     world = World(SimConfig(resolution=resolution, smoke=False))
     radius = world.cfg.sphere_radius
@@ -50,6 +63,7 @@ def calibrate(resolution: int) -> dict:
         "full_output_max_z": float(lift.max()),
         "hover_z_after_300": hover,
         "lopsided_push_x_200": float(push),
+        "off_centre_x_every_50": {offset: _off_centre_offsets(world, offset) for offset in (1.0, 4.0)},
     }
 
 

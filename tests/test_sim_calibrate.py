@@ -1,7 +1,21 @@
+import pytest
+
 from sim.calibrate import calibrate
 
 
-def test_calibration_command_reports_a_landing_and_a_lift():
-    row = calibrate(8)
+@pytest.fixture(scope="module")
+def row():
+    return calibrate(8)
+
+
+def test_calibration_command_reports_a_landing_and_a_lift(row):
     assert 73 <= row["free_fall_landing_step"] <= 150
     assert row["full_output_max_z"] > 10 and set(row["hover_z_after_300"]) == {0.5, 0.6}
+
+
+def test_calibration_follows_an_off_centre_sphere_every_50_steps(row):
+    offsets = row["off_centre_x_every_50"]
+    assert set(offsets) == {1.0, 4.0}
+    for start, series in offsets.items():
+        assert len(series) == 7 and series[0] == start
+        assert all(abs(x) < 50 for x in series)
