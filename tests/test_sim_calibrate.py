@@ -1,6 +1,8 @@
 import pytest
 
-from sim.calibrate import calibrate
+from sim.calibrate import _off_centre_offsets, calibrate
+from sim.config import SimConfig
+from sim.world import World
 
 
 @pytest.fixture(scope="module")
@@ -19,3 +21,10 @@ def test_calibration_follows_an_off_centre_sphere_every_50_steps(row):
     for start, series in offsets.items():
         assert len(series) == 7 and series[0] == start
         assert all(abs(x) < 50 for x in series)
+
+
+def test_off_centre_sphere_mirrored_across_the_jets_moves_as_the_mirror_image(row):
+    world = World(SimConfig(resolution=8, smoke=False))
+    mirrored = _off_centre_offsets(world, -1.0)
+    assert mirrored == [-x for x in row["off_centre_x_every_50"][1.0]]
+    assert any(abs(x + 1.0) > 0.1 for x in mirrored[1:])  # it moved away from its start
