@@ -41,7 +41,7 @@ class TrainConfig:
     """Everything a training run depends on (saved in every checkpoint)."""
 
     iterations: int = 2000  # total optimiser steps, the paper's 2000
-    batch_size: int = 1  # episodes per process and iteration (on CPU, 4 cost ~2-4x as much as 1; see README)
+    batch_size: int = 1  # episodes per process and iteration (a simulator step at 4 costs ~2.3x one at 1 on CPU)
     resolution: int = 32  # simulation grid (for the first iterations - final_iterations)
     final_resolution: int = 32  # grid for the last final_iterations (the paper's 32^3)
     final_iterations: int = 0  # iterations at final_resolution at the end of the run (curriculum)

@@ -21,6 +21,7 @@ def test_calibration_follows_an_off_centre_sphere_every_50_steps(row):
     for start, series in offsets.items():
         assert len(series) == 7 and series[0] == start
         assert all(abs(x) < 50 for x in series)
+        assert any(abs(x - start) > 0.1 for x in series[1:]), f"the sphere started at +{start} never moved"
 
 
 def test_off_centre_sphere_mirrored_across_the_jets_moves_as_the_mirror_image(row):
