@@ -205,6 +205,17 @@ def _training_log(run_dir: pathlib.Path, start_iteration: int):
     return log_path.open("a")
 
 
+# Feature scales a fine-tune may change from its --init-from policy: the maps keep their meaning and shape,
+# only their size changes (a larger velocity_horizon amplifies the velocity maps, say).
+OBSERVATION_GAINS = ("length_scale", "speed_scale", "velocity_horizon")
+
+
+def _with_observation_gains(source: ControllerConfig, target: ControllerConfig) -> ControllerConfig:
+    """source's config with target's OBSERVATION_GAINS: equal to target when the weights carry over."""
+    gains = {name: getattr(target.scales, name) for name in OBSERVATION_GAINS}
+    return dataclasses.replace(source, scales=dataclasses.replace(source.scales, **gains))
+
+
 def _tensorboard(run_dir: pathlib.Path):
     try:
         from torch.utils.tensorboard import SummaryWriter
@@ -240,10 +251,10 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
     init_from = spec.init_from if cfg.init_from == "task" else cfg.init_from
     if init_from and checkpoint is None:
         source = pretrained.load_pretrained(init_from)
-        if source.config != cfg.controller:
+        if _with_observation_gains(source.config, cfg.controller) != cfg.controller:
             raise ValueError(
                 f"--init-from {init_from}: its controller config {source.config} differs from "
-                f"this run's {cfg.controller}"
+                f"this run's {cfg.controller} (only {', '.join(OBSERVATION_GAINS)} may differ)"
             )
         policy.load_state_dict(source.state_dict())
     policy.to(device).train()

@@ -10,8 +10,9 @@ import pytest
 import torch
 
 import sim
-from models import train
-from models.controller import RecurrentConvController
+from models import pretrained, train
+from models.controller import ControllerConfig, RecurrentConvController
+from models.features import FeatureScales
 from models.tasks import get_task
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
@@ -79,6 +80,19 @@ def test_cosine_learning_rate_decays_from_lr_to_lr_final(tmp_path):
     train.main("move", config)
     assert [r["lr"] for r in read_log(tmp_path)] == pytest.approx([1e-3, 5.5e-4, 1e-4])
     assert train.learning_rate(train.TrainConfig(lr=2e-3), 1500) == 2e-3  # no lr_final: constant
+
+
+def test_init_from_carries_the_weights_over_a_changed_observation_gain(tmp_path):
+    torch.manual_seed(5)
+    source = RecurrentConvController(ControllerConfig())
+    pretrained.save_policy(source, tmp_path / "source")
+    tiny = {**TINY, "init_from": str(tmp_path / "source"), "lr": 0.0, "iterations": 1}
+    rescaled = ControllerConfig(scales=FeatureScales(velocity_horizon=15.0))
+    train.main("move", train.TrainConfig(run_dir=str(tmp_path / "rescaled"), controller=rescaled, **tiny))
+    weights = torch.load(tmp_path / "rescaled" / "checkpoint.pt", weights_only=True)["policy"]
+    assert all(torch.equal(weights[k], v) for k, v in source.state_dict().items())
+    with pytest.raises(ValueError, match="differs from this run's"):
+        train.main("move", train.TrainConfig(run_dir=str(tmp_path / "x"), controller=ControllerConfig(depth=2), **tiny))
 
 
 def test_resume_rejects_a_corrupt_checkpoint(tmp_path):
