@@ -34,14 +34,37 @@ def closest_distance(positions: torch.Tensor, goals: torch.Tensor) -> torch.Tens
     return distances(positions, goals).amin(dim=1)
 
 
-def median_distance_by_step(positions: torch.Tensor, goals: torch.Tensor, every: int = 50) -> dict[str, float]:
-    """Median distance (over episodes and spheres) at every `every`-th step and the last: the course of a run.
+def _median_by_step(values: torch.Tensor, every: int) -> dict[str, float]:
+    """values [B, T+1, K] -> their median over episodes and spheres at every `every`-th step and the last.
 
     Keyed by the step as a string, as JSON keeps it.
     """
-    dist = distances(positions, goals).double()  # [B, T+1, K]
-    steps = sorted({*range(0, dist.shape[1], every), dist.shape[1] - 1})
-    return {str(step): torch.quantile(dist[:, step].flatten(), 0.5).item() for step in steps}
+    values = values.double()
+    steps = sorted({*range(0, values.shape[1], every), values.shape[1] - 1})
+    return {str(step): torch.quantile(values[:, step].flatten(), 0.5).item() for step in steps}
+
+
+def median_distance_by_step(positions: torch.Tensor, goals: torch.Tensor, every: int = 50) -> dict[str, float]:
+    """Median distance (over episodes and spheres) at every `every`-th step and the last: the course of a run."""
+    return _median_by_step(distances(positions, goals), every)
+
+
+def median_height_error_by_step(positions: torch.Tensor, goals: torch.Tensor, every: int = 50) -> dict[str, float]:
+    """Median signed height error z - goal z by step: > 0 when the spheres drift above their goals."""
+    return _median_by_step(positions[..., 2] - goals[:, None, :, 2], every)
+
+
+def median_horizontal_distance_by_step(
+    positions: torch.Tensor, goals: torch.Tensor, every: int = 50
+) -> dict[str, float]:
+    """Median distance to the goal in the xy plane by step: with the height error, which way a run fails."""
+    return _median_by_step((positions[..., :2] - goals[:, None, :, :2]).norm(dim=-1), every)
+
+
+def off_table(positions: torch.Tensor, domain_size: float = 100.0) -> torch.Tensor:
+    """[B, K] bool: the sphere's centre ends outside the table's footprint (x or y outside [0, domain_size])."""
+    final_xy = positions[:, -1, :, :2]
+    return ((final_xy < 0) | (final_xy > domain_size)).any(dim=-1)
 
 
 def path_excess_percent(positions: torch.Tensor, min_straight: float = 1.0) -> torch.Tensor:
@@ -91,6 +114,9 @@ def summarise(positions: torch.Tensor, goals: torch.Tensor, outputs: torch.Tenso
         "within_5_final": (final < WITHIN).all(dim=1).double().mean().item(),
         "closest_distance": _stats(closest_distance(positions, goals).flatten()),
         "median_distance_by_step": median_distance_by_step(positions, goals),
+        "median_height_error_by_step": median_height_error_by_step(positions, goals),
+        "median_horizontal_distance_by_step": median_horizontal_distance_by_step(positions, goals),
+        "off_table_final": off_table(positions).double().mean().item(),
         "emitted_volume_mean": emitted_volume(outputs).mean().item(),
     }
     if task_kind == "keep":

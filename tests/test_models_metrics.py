@@ -59,3 +59,16 @@ def test_summaries():
     assert move["final_distance"]["p90"] == 0.0 and move["steps"] == 3
     assert move["median_distance_by_step"] == {"0": 30.0, "3": 0.0}  # every 50 steps and the last
     assert metrics.median_distance_by_step(positions, goals, every=2) == {"0": 30.0, "2": 3.0, "3": 0.0}
+
+
+def test_height_error_horizontal_distance_and_off_table():
+    goals = torch.tensor([[[50.0, 50.0, 20.0]], [[90.0, 50.0, 20.0]]], dtype=torch.float64)
+    positions = goals[:, None].repeat(1, 3, 1, 1)  # B=2, T+1=3
+    positions[:, 1, 0, 2] += torch.tensor([4.0, 8.0])  # both rise above their goals at step 1
+    positions[:, 2, 0, 0] += torch.tensor([3.0, 15.0])  # then drift along x; episode 2 off the table
+    positions[:, 2, 0, 2] -= 2.0  # and sink below
+    assert metrics.median_height_error_by_step(positions, goals, every=1) == {"0": 0.0, "1": 6.0, "2": -2.0}
+    assert metrics.median_horizontal_distance_by_step(positions, goals, every=1) == {"0": 0.0, "1": 0.0, "2": 9.0}
+    assert metrics.off_table(positions).tolist() == [[False], [True]]
+    summary = metrics.summarise(positions, goals, torch.zeros(2, 2, 8, 8, dtype=torch.float64), "keep")
+    assert summary["off_table_final"] == 0.5 and summary["median_height_error_by_step"]["2"] == -2.0
