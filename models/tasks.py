@@ -4,8 +4,9 @@ Goals lie where a user can drag one in the playground: x, y in [15, 85], z in [1
 table (resting, z = radius), at the goal, or in the air, at rest or moving. The wind is constant through an
 episode, unobserved, of random horizontal direction and magnitude up to a fraction of the max emitter speed.
 
-keep, keep_wind, move and move_wind are served by one policy ("move"), trained on the union of their
-scenarios; two_objects and energy have their own.
+move and move_wind are served by one policy ("move"), trained on the union of the keep and move scenarios;
+keep and keep_wind by "energy" (that policy fine-tuned with beta 0.02), which holds a sphere better (README,
+Results); two_objects has its own.
 """
 
 from __future__ import annotations
@@ -57,8 +58,8 @@ TWO_GOALS = ((-10.0, 50.0, 20.0), (110.0, 50.0, 20.0))
 TASKS: dict[str, Task] = {
     t.name: t
     for t in [
-        Task("keep", "keep", Scenario(start_table=0.0, start_goal=1.0), "move", GENERAL),
-        Task("keep_wind", "keep", Scenario(start_table=0.0, start_goal=1.0, wind_fraction=0.2), "move", GENERAL),
+        Task("keep", "keep", Scenario(start_table=0.0, start_goal=1.0), "energy", GENERAL),
+        Task("keep_wind", "keep", Scenario(start_table=0.0, start_goal=1.0, wind_fraction=0.2), "energy", GENERAL),
         Task("move", "move", Scenario(), "move", GENERAL),
         Task("move_wind", "move", Scenario(wind_fraction=0.2), "move", GENERAL),
         Task(
