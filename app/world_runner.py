@@ -24,7 +24,7 @@ from models.tasks import get_task
 
 TASKS = ("keep", "move", "two_objects")
 SPHERES_PER_TASK = {"keep": 1, "move": 1, "two_objects": 2}
-DEFAULT_POLICY = {task: get_task(task).policy for task in TASKS}  # keep: energy, which holds best
+DEFAULT_POLICY = {task: get_task(task).policy for task in TASKS}  # the policy each task preset names
 # Where a user may put a goal (the region the policies are trained on); the scene's gizmos clamp to it.
 GOAL_LOW = np.array([15.0, 15.0, 15.0])
 GOAL_HIGH = np.array([85.0, 85.0, 50.0])
