@@ -35,6 +35,13 @@ def test_general_training_mix_covers_every_start_kind():
     assert 0.3 < (e.wind.norm(dim=-1) > 0).double().mean() < 0.7
 
 
+def test_keep_training_mix_starts_at_the_goal_with_wind_in_half():
+    e = draw("keep", train=True)
+    assert torch.equal(e.positions, e.goals) and (e.velocities == 0).all()
+    assert 0.3 < (e.wind.norm(dim=-1) > 0).double().mean() < 0.7
+    assert TASKS["keep"].init_from == TASKS["keep_wind"].init_from == "energy"
+
+
 def test_two_objects_fixed_goals_and_no_overlap():
     e = draw("two_objects")
     assert e.positions.shape == (400, 2, 3)
