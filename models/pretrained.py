@@ -105,7 +105,7 @@ def available() -> list[str]:
 
 
 def load_pretrained(name: str, device="cpu") -> RecurrentConvController:
-    """A shipped policy by name ("move", "two_objects", "energy"), or a policy directory by path."""
+    """A shipped policy by name ("keep", "move", "two_objects", "energy"), or a policy directory by path."""
     if name in available():
         return load_policy(PRETRAINED_DIR / name, device=device)
     if "/" in name and pathlib.Path(name).is_dir():

@@ -5,8 +5,8 @@ table (resting, z = radius), at the goal, or in the air, at rest or moving. The 
 episode, unobserved, of random horizontal direction and magnitude up to a fraction of the max emitter speed.
 
 move and move_wind are served by one policy ("move"), trained on the union of the keep and move scenarios;
-keep and keep_wind by "energy" (that policy fine-tuned with beta 0.02), which holds a sphere better (README,
-Results); two_objects has its own.
+keep and keep_wind by "keep", a specialist fine-tuned from "energy" (the move policy fine-tuned with beta 0.02)
+on keep episodes only, which holds a sphere better than either (README, Results); two_objects has its own.
 """
 
 from __future__ import annotations
@@ -60,12 +60,12 @@ TWO_GOALS = ((-10.0, 50.0, 20.0), (110.0, 50.0, 20.0))
 TASKS: dict[str, Task] = {
     t.name: t
     for t in [
-        Task("keep", "keep", Scenario(start_table=0.0, start_goal=1.0), "energy", KEEP, init_from="energy"),
+        Task("keep", "keep", Scenario(start_table=0.0, start_goal=1.0), "keep", KEEP, init_from="energy"),
         Task(
             "keep_wind",
             "keep",
             Scenario(start_table=0.0, start_goal=1.0, wind_fraction=0.2),
-            "energy",
+            "keep",
             KEEP,
             init_from="energy",
         ),

@@ -57,6 +57,6 @@ def test_seeded_and_reproducible():
 
 def test_presets():
     assert TASKS["energy"].beta == 0.02 and TASKS["energy"].init_from == "move"
-    assert {t.policy for t in TASKS.values()} == {"move", "two_objects", "energy"}
+    assert {t.policy for t in TASKS.values()} == {"keep", "move", "two_objects", "energy"}
     with pytest.raises(ValueError, match="unknown task"):
         get_task("fly")
