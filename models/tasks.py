@@ -53,22 +53,16 @@ class Task:
 
 # One policy for keep / move, with and without wind: every start kind, wind in half of the episodes.
 GENERAL = Scenario(start_table=0.5, start_goal=0.25, start_air=0.25, wind_fraction=0.2, wind_share=0.5)
-# A keep specialist: every episode starts at its goal, wind in half of them.
-KEEP = Scenario(start_table=0.0, start_goal=1.0, wind_fraction=0.2, wind_share=0.5)
+AT_GOAL = Scenario(start_table=0.0, start_goal=1.0)  # keep: every episode starts at rest at its goal
+# The keep specialist's training mix: keep episodes, wind in half of them.
+KEEP = dataclasses.replace(AT_GOAL, wind_fraction=0.2, wind_share=0.5)
 TWO_GOALS = ((-10.0, 50.0, 20.0), (110.0, 50.0, 20.0))
 
 TASKS: dict[str, Task] = {
     t.name: t
     for t in [
-        Task("keep", "keep", Scenario(start_table=0.0, start_goal=1.0), "keep", KEEP, init_from="energy"),
-        Task(
-            "keep_wind",
-            "keep",
-            Scenario(start_table=0.0, start_goal=1.0, wind_fraction=0.2),
-            "keep",
-            KEEP,
-            init_from="energy",
-        ),
+        Task("keep", "keep", AT_GOAL, "keep", KEEP, init_from="energy"),
+        Task("keep_wind", "keep", dataclasses.replace(AT_GOAL, wind_fraction=0.2), "keep", KEEP, init_from="energy"),
         Task("move", "move", Scenario(), "move", GENERAL),
         Task("move_wind", "move", Scenario(wind_fraction=0.2), "move", GENERAL),
         Task(
