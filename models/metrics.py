@@ -12,6 +12,7 @@ import torch
 
 WITHIN = 5.0  # domain units: the paper's tolerance
 LEFT_SIDE, RIGHT_SIDE = 15.0, 85.0  # two objects: sphere 1 must end at x <= 15, sphere 2 at x >= 85
+GOAL_HEIGHT_EDGES = (15.0, 20.0, 25.0, 30.0, 35.0, 40.0, 45.0, 50.0)  # the goals' z range in 5-unit bands
 
 
 def distances(positions: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
@@ -89,6 +90,26 @@ def on_their_sides(positions: torch.Tensor) -> torch.Tensor:
     return (final_x[:, 0] <= LEFT_SIDE) & (final_x[:, 1] >= RIGHT_SIDE)
 
 
+def share_by_goal_height(
+    success: torch.Tensor, goals: torch.Tensor, edges: tuple[float, ...] = GOAL_HEIGHT_EDGES
+) -> dict[str, dict]:
+    """success [B] bool, goals [B, 1, 3] -> {"15-20": {"episodes": n, "share": s}, ...}: which heights fail.
+
+    One entry per band [edges[i], edges[i + 1]) with at least one episode; the last band includes its top edge.
+    """
+    heights = goals[:, 0, 2]
+    bands = {}
+    for i, (low, high) in enumerate(zip(edges[:-1], edges[1:])):
+        last = i == len(edges) - 2
+        in_band = (heights >= low) & ((heights <= high) if last else (heights < high))
+        if in_band.any():
+            bands[f"{low:g}-{high:g}"] = {
+                "episodes": int(in_band.sum()),
+                "share": success[in_band].double().mean().item(),
+            }
+    return bands
+
+
 def _stats(values: torch.Tensor) -> dict:
     values = values[torch.isfinite(values)].double()
     if values.numel() == 0:
@@ -119,9 +140,15 @@ def summarise(positions: torch.Tensor, goals: torch.Tensor, outputs: torch.Tenso
         "off_table_final": off_table(positions).double().mean().item(),
         "emitted_volume_mean": emitted_volume(outputs).mean().item(),
     }
+    one_sphere = positions.shape[2] == 1
+    if one_sphere:
+        summary["within_5_final_by_goal_height"] = share_by_goal_height((final < WITHIN)[:, 0], goals)
     if task_kind == "keep":
+        held = (max_distance(positions, goals) < WITHIN).all(dim=1)  # [B]
         summary["max_distance"] = _stats(max_distance(positions, goals).flatten())
-        summary["within_5_every_step"] = (max_distance(positions, goals) < WITHIN).all(dim=1).double().mean().item()
+        summary["within_5_every_step"] = held.double().mean().item()
+        if one_sphere:
+            summary["within_5_every_step_by_goal_height"] = share_by_goal_height(held, goals)
     else:
         summary["path_excess_percent"] = _stats(path_excess_percent(positions).flatten())
     if task_kind == "two_objects":

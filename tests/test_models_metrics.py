@@ -72,3 +72,21 @@ def test_height_error_horizontal_distance_and_off_table():
     assert metrics.off_table(positions).tolist() == [[False], [True]]
     summary = metrics.summarise(positions, goals, torch.zeros(2, 2, 8, 8, dtype=torch.float64), "keep")
     assert summary["off_table_final"] == 0.5 and summary["median_height_error_by_step"]["2"] == -2.0
+
+
+def test_share_by_goal_height_bands_the_goals_z():
+    heights = torch.tensor([15.0, 17.0, 19.9, 20.0, 49.0, 50.0], dtype=torch.float64)
+    goals = torch.stack([torch.full_like(heights, 50.0), torch.full_like(heights, 50.0), heights], dim=-1)[:, None]
+    success = torch.tensor([True, False, False, True, True, False])
+    bands = metrics.share_by_goal_height(success, goals)
+    assert list(bands) == ["15-20", "20-25", "45-50"]  # empty bands are left out; 50 falls in the last
+    assert bands["15-20"] == {"episodes": 3, "share": pytest.approx(1 / 3)}
+    assert bands["45-50"] == {"episodes": 2, "share": 0.5}
+
+    positions = goals[:, None].repeat(1, 3, 1, 1)  # B=6, T+1=3, all at their goals
+    positions[[1, 2, 5], 1, 0, 0] += 6.0  # these stray at step 1 and come back
+    summary = metrics.summarise(positions, goals, torch.zeros(6, 2, 8, 8, dtype=torch.float64), "keep")
+    assert summary["within_5_every_step_by_goal_height"] == bands
+    assert all(band["share"] == 1.0 for band in summary["within_5_final_by_goal_height"].values())
+    two = metrics.summarise(positions.repeat(1, 1, 2, 1), goals.repeat(1, 2, 1), torch.zeros(6, 2, 8, 8), "keep")
+    assert "within_5_every_step_by_goal_height" not in two  # one sphere's height per episode only
