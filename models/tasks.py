@@ -36,6 +36,7 @@ class Scenario:
     fixed_goals: tuple[tuple[float, float, float], ...] | None = None  # per sphere; None: random goals
     wind_fraction: float = 0.0  # largest wind as a fraction of max_emitter_speed (0.2: the paper's 20%)
     wind_share: float = 1.0  # share of episodes with wind (the others have none)
+    high_goal_share: float = 0.0  # share of episodes whose goal z is drawn from the upper half of the range only
 
 
 @dataclasses.dataclass(frozen=True)
@@ -131,6 +132,14 @@ def sample_episodes(
         goals = torch.tensor(scenario.fixed_goals, dtype=torch.float64).expand(b, k, 3).clone()
     else:
         goals = _uniform((b, k, 3), GOAL_LOW, GOAL_HIGH, generator)
+        if not 0.0 <= scenario.high_goal_share <= 1.0:
+            raise ValueError(f"high_goal_share must be in [0, 1], got {scenario.high_goal_share}")
+        if scenario.high_goal_share > 0:  # folding the lower half of z onto the upper keeps those goals uniform
+            low, high = GOAL_LOW[2], GOAL_HIGH[2]
+            middle = (low + high) / 2
+            high_goal = torch.rand(b, generator=generator, dtype=torch.float64) < scenario.high_goal_share
+            folded = torch.where(goals[..., 2] < middle, goals[..., 2] + (middle - low), goals[..., 2])
+            goals[..., 2] = torch.where(high_goal[:, None], folded, goals[..., 2])
 
     shares = torch.tensor([scenario.start_table, scenario.start_goal, scenario.start_air], dtype=torch.float64)
     if (shares < 0).any() or shares.sum() <= 0:

@@ -53,6 +53,7 @@ class TrainConfig:
     grad_clip: float = 1.0  # max global gradient norm
     beta: float | None = None  # energy weight; None: the task's (0.001, energy 0.02)
     episodes: str = "train"  # "train": the task's training mix of starts and winds; "eval": its evaluated
+    high_goal_share: float | None = None  # share of episodes with goal z in the upper half; None: the task's (0)
     seed: int = 0  # seeds the initial weights and every iteration's episodes
     device: str = "auto"  # "auto" (cuda if available), "cpu", "cuda", "cuda:N"
     threads: int = 1  # torch CPU threads per process (1 measured fastest on the 2-core machine)
@@ -239,6 +240,8 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
     if cfg.episodes not in ("train", "eval"):
         raise ValueError(f"episodes must be 'train' or 'eval', got '{cfg.episodes}'")
     scenario = spec.train if cfg.episodes == "train" else spec.eval
+    if cfg.high_goal_share is not None:
+        scenario = dataclasses.replace(scenario, high_goal_share=cfg.high_goal_share)
     if cfg.controller.num_spheres != scenario.num_spheres:
         cfg = dataclasses.replace(cfg, controller=dataclasses.replace(cfg.controller, num_spheres=scenario.num_spheres))
     rank, world_size = _distributed()
@@ -343,6 +346,7 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
                             "lr_final": cfg.lr_final,
                             "init_from": init_from,
                             "episode_steps": [cfg.min_steps, cfg.max_steps],
+                            "high_goal_share": scenario.high_goal_share,
                             "backprop_steps": cfg.backprop_steps,
                             "seed": cfg.seed,
                             "sim": dataclasses.asdict(sim_cfg),

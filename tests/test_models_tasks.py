@@ -1,3 +1,5 @@
+import dataclasses
+
 import pytest
 import torch
 
@@ -40,6 +42,18 @@ def test_keep_training_mix_starts_at_the_goal_with_wind_in_half():
     assert torch.equal(e.positions, e.goals) and (e.velocities == 0).all()
     assert 0.3 < (e.wind.norm(dim=-1) > 0).double().mean() < 0.7
     assert TASKS["keep"].init_from == TASKS["keep_wind"].init_from == "energy"
+
+
+def test_high_goal_share_moves_that_share_of_goals_to_the_upper_half():
+    scenario = dataclasses.replace(TASKS["keep"].train, high_goal_share=0.5)
+    e = sample_episodes(scenario, 4000, torch.Generator().manual_seed(0))
+    z, middle = e.goals[..., 2], (GOAL_LOW[2] + GOAL_HIGH[2]) / 2
+    assert 0.7 < (z >= middle).double().mean() < 0.8  # half uniform, half in the upper half: 75%
+    assert z.min() >= GOAL_LOW[2] and z.max() <= GOAL_HIGH[2] and torch.equal(e.positions, e.goals)
+    upper = z[z >= middle]
+    assert abs(upper.mean().item() - (middle + GOAL_HIGH[2]) / 2) < 0.5  # still uniform up there
+    with pytest.raises(ValueError, match="high_goal_share"):
+        sample_episodes(dataclasses.replace(scenario, high_goal_share=1.5), 4, torch.Generator())
 
 
 def test_two_objects_fixed_goals_and_no_overlap():

@@ -13,7 +13,7 @@ import sim
 from models import pretrained, train
 from models.controller import ControllerConfig, RecurrentConvController
 from models.features import FeatureScales
-from models.tasks import get_task
+from models.tasks import get_task, sample_episodes
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 TINY = dict(resolution=8, min_steps=12, max_steps=20, backprop_steps=12, batch_size=2, progress=False, init_from=None)
@@ -80,6 +80,20 @@ def test_cosine_learning_rate_decays_from_lr_to_lr_final(tmp_path):
     train.main("move", config)
     assert [r["lr"] for r in read_log(tmp_path)] == pytest.approx([1e-3, 5.5e-4, 1e-4])
     assert train.learning_rate(train.TrainConfig(lr=2e-3), 1500) == 2e-3  # no lr_final: constant
+
+
+def test_high_goal_share_overrides_the_task_mix(tmp_path, monkeypatch):
+    drawn = []
+
+    def recording(scenario, *args, **kwargs):
+        episodes = sample_episodes(scenario, *args, **kwargs)
+        drawn.append(episodes.goals[..., 2])
+        return episodes
+
+    monkeypatch.setattr(train, "sample_episodes", recording)
+    train.main("keep", train.TrainConfig(iterations=2, run_dir=str(tmp_path), high_goal_share=1.0, **TINY))
+    heights = torch.cat(drawn)
+    assert len(drawn) == 2 and (heights >= 32.5).all()  # every goal in the upper half of [15, 50]
 
 
 def test_init_from_carries_the_weights_over_a_changed_observation_gain(tmp_path):
