@@ -68,7 +68,8 @@ class TrainConfig:
 
 
 def _episode_loss(policy, world: sim.World, scenario: Scenario, cfg: TrainConfig, beta: float, generator, device):
-    """Run one batch of episodes; returns (loss, final distance [B, K]) for the backpropagated window."""
+    """Run one batch of episodes; returns (loss, final distance [B, K], emitted volume [B]) for the
+    backpropagated window (the volume: mean emitter output, as models.metrics.emitted_volume)."""
     dtype = world.dtype
     episodes = sample_episodes(scenario, cfg.batch_size, generator, world.cfg)
     steps = int(torch.randint(cfg.min_steps, cfg.max_steps + 1, (1,), generator=generator))
@@ -90,14 +91,16 @@ def _episode_loss(policy, world: sim.World, scenario: Scenario, cfg: TrainConfig
     window = min(cfg.backprop_steps, steps)
     path = torch.zeros(cfg.batch_size, device=device, dtype=dtype)  # sum_k |x_k - g|^2, [B]
     energy = torch.zeros_like(path)  # sum_k |u_k|^2, [B]
+    volume = torch.zeros_like(path)  # sum_k mean(u_k), [B]
     for _ in range(window):
         outputs, h = policy(state.positions, state.velocities, goals, h)  # [B, G, G]
         state = world.step(state, outputs)
         path = path + ((state.positions - goals) ** 2).sum(dim=(1, 2))
         energy = energy + (outputs**2).sum(dim=(1, 2))
+        volume = volume + outputs.detach().mean(dim=(1, 2))
     final = ((state.positions - goals) ** 2).sum(dim=(1, 2))  # [B]
     loss = (final + path / window + beta * energy).mean()
-    return loss, (state.positions - goals).detach().norm(dim=-1)
+    return loss, (state.positions - goals).detach().norm(dim=-1), volume / window
 
 
 def learning_rate(cfg: TrainConfig, iteration: int) -> float:
@@ -303,7 +306,7 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
                 device=device,
             )
         _seed_iteration(cfg.seed, rank, iteration, generator)
-        loss, distance = _episode_loss(model, worlds[resolution], scenario, cfg, beta, generator, device)
+        loss, distance, volume = _episode_loss(model, worlds[resolution], scenario, cfg, beta, generator, device)
         for group in optimizer.param_groups:
             group["lr"] = learning_rate(cfg, iteration)
         optimizer.zero_grad(set_to_none=True)
@@ -315,6 +318,7 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
             "iteration": iteration,
             "loss": loss.item(),
             "final_distance": distance.mean().item(),
+            "emitted_volume": volume.mean().item(),
             "grad_norm": grad_norm.item(),
             "lr": optimizer.param_groups[0]["lr"],
             "resolution": resolution,
@@ -326,7 +330,7 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
             log_file.write(json.dumps(record) + "\n")
             log_file.flush()
             if tb is not None:
-                for key in ("loss", "final_distance", "grad_norm"):
+                for key in ("loss", "final_distance", "emitted_volume", "grad_norm"):
                     tb.add_scalar(key, record[key], iteration)
             done = iteration + 1 == end
             if done or time.monotonic() - last_checkpoint > 60 * cfg.checkpoint_minutes:

@@ -42,13 +42,16 @@ def summarise(records: list[dict], block: int = 100) -> dict:
     seconds = [r["seconds"] for r in records]
     curve = []
     for first in range(0, len(records), block):
-        distances = [r["final_distance"] for r in records[first : first + block]]
+        chunk = records[first : first + block]
+        distances = [r["final_distance"] for r in chunk]
+        volumes = [r["emitted_volume"] for r in chunk if "emitted_volume" in r]  # logged since session 8
         curve.append(
             {
                 "first_iteration": records[first]["iteration"],
                 "iterations": len(distances),
                 "final_distance_median": statistics.median(distances),
                 "final_distance_mean": statistics.fmean(distances),
+                "emitted_volume_mean": statistics.fmean(volumes) if len(volumes) == len(chunk) else None,
             }
         )
     return {
@@ -89,10 +92,14 @@ def main(run_dir: pathlib.Path = pathlib.Path("runs/move"), block: int = 100, ou
         f"{summary['seconds_per_iteration_median']:.2f} s/iteration (median; mean "
         f"{summary['seconds_per_iteration_mean']:.2f}), {summary['total_hours']:.2f} h in all"
     )
-    print("\n| iterations | final distance, median | mean |\n|---|---|---|")
+    print("\n| iterations | final distance, median | mean | emitted volume |\n|---|---|---|---|")
     for c in summary["curve"]:
         last = c["first_iteration"] + c["iterations"] - 1
-        print(f"| {c['first_iteration']}-{last} | {c['final_distance_median']:.1f} | {c['final_distance_mean']:.1f} |")
+        volume = "-" if c["emitted_volume_mean"] is None else f"{c['emitted_volume_mean']:.3f}"
+        print(
+            f"| {c['first_iteration']}-{last} | {c['final_distance_median']:.1f} | "
+            f"{c['final_distance_mean']:.1f} | {volume} |"
+        )
     out = out or RESULTS_DIR / run_dir.name / "learning_curve.png"
     out.parent.mkdir(parents=True, exist_ok=True)
     plot_curve(summary, out, run_dir.name)

@@ -29,7 +29,7 @@ def held_out_loss(policy, seed=99):
     generator = torch.Generator().manual_seed(seed)
     policy.eval()
     with torch.no_grad():
-        loss, _ = train._episode_loss(policy, world, get_task("keep").eval, cfg, 0.001, generator, "cpu")
+        loss, _, _ = train._episode_loss(policy, world, get_task("keep").eval, cfg, 0.001, generator, "cpu")
     return loss.item()
 
 
@@ -79,6 +79,7 @@ def test_cosine_learning_rate_decays_from_lr_to_lr_final(tmp_path):
     config = train.TrainConfig(iterations=3, run_dir=str(tmp_path), lr=1e-3, lr_final=1e-4, **TINY)
     train.main("move", config)
     assert [r["lr"] for r in read_log(tmp_path)] == pytest.approx([1e-3, 5.5e-4, 1e-4])
+    assert all(0.0 < r["emitted_volume"] < 1.0 for r in read_log(tmp_path))  # mean sigmoid output
     assert train.learning_rate(train.TrainConfig(lr=2e-3), 1500) == 2e-3  # no lr_final: constant
 
 

@@ -22,6 +22,15 @@ def test_summary_of_a_hand_made_log(tmp_path):
     assert (tmp_path / "curve.png").stat().st_size > 1000
 
 
+def test_volume_column_only_where_every_record_logged_it(tmp_path):
+    rows = [{"iteration": i, "final_distance": 10.0, "seconds": 1.0} for i in range(4)]
+    for row, volume in zip(rows[1:], (0.2, 0.3, 0.5)):  # iteration 0 from a run before volumes were logged
+        row["emitted_volume"] = volume
+    _write_log(tmp_path / "metrics.jsonl", rows)
+    summary = training_log.summarise(training_log.read_log(tmp_path / "metrics.jsonl"), block=2)
+    assert [c["emitted_volume_mean"] for c in summary["curve"]] == [None, pytest.approx(0.4)]
+
+
 def test_bad_logs_are_clear_errors(tmp_path):
     with pytest.raises(ValueError, match="no training log"):
         training_log.read_log(tmp_path / "missing.jsonl")
