@@ -5,8 +5,9 @@ table (resting, z = radius), at the goal, or in the air, at rest or moving. The 
 episode, unobserved, of random horizontal direction and magnitude up to a fraction of the max emitter speed.
 
 move and move_wind are served by one policy ("move"), trained on the union of the keep and move scenarios;
-keep and keep_wind by "keep", a specialist fine-tuned from "energy" (the move policy fine-tuned with beta 0.02)
-on keep episodes only, which holds a sphere better than either (README, Results); two_objects has its own.
+keep and keep_wind by "keep", a specialist fine-tuned from "energy_2000" (the first move policy fine-tuned with
+beta 0.02) on keep episodes only, which holds a sphere better than either (README, Results); two_objects has its
+own; energy by "energy", energy_2000 fine-tuned further with beta 0.05.
 """
 
 from __future__ import annotations
@@ -62,8 +63,10 @@ TWO_GOALS = ((-10.0, 50.0, 20.0), (110.0, 50.0, 20.0))
 TASKS: dict[str, Task] = {
     t.name: t
     for t in [
-        Task("keep", "keep", AT_GOAL, "keep", KEEP, init_from="energy"),
-        Task("keep_wind", "keep", dataclasses.replace(AT_GOAL, wind_fraction=0.2), "keep", KEEP, init_from="energy"),
+        Task("keep", "keep", AT_GOAL, "keep", KEEP, init_from="energy_2000"),
+        Task(
+            "keep_wind", "keep", dataclasses.replace(AT_GOAL, wind_fraction=0.2), "keep", KEEP, init_from="energy_2000"
+        ),
         Task("move", "move", Scenario(), "move", GENERAL),
         Task("move_wind", "move", Scenario(wind_fraction=0.2), "move", GENERAL),
         Task(

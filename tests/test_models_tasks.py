@@ -41,7 +41,7 @@ def test_keep_training_mix_starts_at_the_goal_with_wind_in_half():
     e = draw("keep", train=True)
     assert torch.equal(e.positions, e.goals) and (e.velocities == 0).all()
     assert 0.3 < (e.wind.norm(dim=-1) > 0).double().mean() < 0.7
-    assert TASKS["keep"].init_from == TASKS["keep_wind"].init_from == "energy"
+    assert TASKS["keep"].init_from == TASKS["keep_wind"].init_from == "energy_2000"
 
 
 def test_high_goal_share_moves_that_share_of_goals_to_the_upper_half():
