@@ -47,12 +47,14 @@ def test_short_metrics_are_the_prefix_of_the_long_episodes(policy_dir, tmp_path)
     assert flat(short["steps_10"]) == pytest.approx(flat(long["steps_10"]), rel=1e-5)
 
 
-def flat(summary: dict) -> dict:
-    """One level of keys, so pytest.approx can compare nested metrics."""
+def flat(summary: dict, prefix: str = "") -> dict:
+    """One level of dotted keys, so pytest.approx can compare nested metrics."""
     out = {}
     for key, value in summary.items():
-        for sub, number in value.items() if isinstance(value, dict) else [("", value)]:
-            out[f"{key}.{sub}"] = number
+        if isinstance(value, dict):
+            out.update(flat(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
     return out
 
 
