@@ -44,7 +44,7 @@ def summarise(records: list[dict], block: int = 100) -> dict:
     for first in range(0, len(records), block):
         chunk = records[first : first + block]
         distances = [r["final_distance"] for r in chunk]
-        volumes = [r["emitted_volume"] for r in chunk if "emitted_volume" in r]  # logged since session 8
+        volumes = [r["emitted_volume"] for r in chunk if "emitted_volume" in r]  # older runs did not log it
         curve.append(
             {
                 "first_iteration": records[first]["iteration"],
