@@ -10,9 +10,12 @@ import math
 
 import torch
 
+from models.tasks import GOAL_HIGH, GOAL_LOW
+
 WITHIN = 5.0  # domain units: the paper's tolerance
 LEFT_SIDE, RIGHT_SIDE = 15.0, 85.0  # two objects: sphere 1 must end at x <= 15, sphere 2 at x >= 85
-GOAL_HEIGHT_EDGES = (15.0, 20.0, 25.0, 30.0, 35.0, 40.0, 45.0, 50.0)  # the goals' z range in 5-unit bands
+# The goals' z range (models.tasks) in 5-unit bands: 15, 20, ..., 50.
+GOAL_HEIGHT_EDGES = tuple(float(z) for z in range(int(GOAL_LOW[2]), int(GOAL_HIGH[2]) + 1, 5))
 
 
 def distances(positions: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
@@ -144,8 +147,9 @@ def summarise(positions: torch.Tensor, goals: torch.Tensor, outputs: torch.Tenso
     if one_sphere:
         summary["within_5_final_by_goal_height"] = share_by_goal_height((final < WITHIN)[:, 0], goals)
     if task_kind == "keep":
-        held = (max_distance(positions, goals) < WITHIN).all(dim=1)  # [B]
-        summary["max_distance"] = _stats(max_distance(positions, goals).flatten())
+        largest = max_distance(positions, goals)  # [B, K]
+        held = (largest < WITHIN).all(dim=1)  # [B]
+        summary["max_distance"] = _stats(largest.flatten())
         summary["within_5_every_step"] = held.double().mean().item()
         if one_sphere:
             summary["within_5_every_step_by_goal_height"] = share_by_goal_height(held, goals)

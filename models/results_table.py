@@ -56,6 +56,12 @@ def describe(summary: dict) -> str:
     return "; ".join(parts)
 
 
+def against_move(summary: dict, move_summary: dict) -> tuple[float, float]:
+    """(emitted volume cut, mean final distance ratio) of a policy against the move policy, as the energy target."""
+    cut = 1 - summary["emitted_volume_mean"] / move_summary["emitted_volume_mean"]
+    return cut, summary["final_distance"]["mean"] / move_summary["final_distance"]["mean"]
+
+
 def target_met(task: str, summary: dict, move_summary: dict | None) -> str:
     """'yes' / 'no' for the task's target at 600 steps; '-' where it has none or needs another task's numbers."""
     final = summary["final_distance"]
@@ -69,8 +75,8 @@ def target_met(task: str, summary: dict, move_summary: dict | None) -> str:
     elif task == "two_objects":
         met = summary["on_their_sides"] >= 0.95
     elif task == "energy" and move_summary is not None:
-        cut = 1 - summary["emitted_volume_mean"] / move_summary["emitted_volume_mean"]
-        met = cut >= 0.70 and final["mean"] <= 1.5 * move_summary["final_distance"]["mean"]
+        cut, ratio = against_move(summary, move_summary)
+        met = cut >= 0.70 and ratio <= 1.5
     else:
         return "-"
     return "yes" if met else "no"
@@ -94,6 +100,9 @@ def table(results_dir: pathlib.Path = RESULTS_DIR, steps: int = 600, long_steps:
         if training.get("init_from"):
             iterations = f"{iterations} after {training['init_from']}"
         cells = [describe(s) if s else "-" for s in (short, long)]
+        if task == "energy" and short and move_summary:
+            cut, ratio = against_move(short, move_summary)
+            cells[0] += f"; against move: volume cut {100 * cut:.1f}%, mean distance {ratio:.2f}x"
         met = target_met(task, short, move_summary) if short else "-"
         lines.append(
             f"| {task} | {PAPER[task]} | {TARGET[task]} | {result['policy']} ({iterations}) | "

@@ -129,14 +129,14 @@ def sample_episodes(
     sim_cfg = sim_cfg or sim.SimConfig()
     sphere_radius, domain_size = sim_cfg.sphere_radius, sim_cfg.domain_size
     b, k = batch_size, scenario.num_spheres
+    if not 0.0 <= scenario.high_goal_share <= 1.0:
+        raise ValueError(f"high_goal_share must be in [0, 1], got {scenario.high_goal_share}")
     if scenario.fixed_goals is not None:
         if len(scenario.fixed_goals) != k:
             raise ValueError(f"scenario has {k} spheres but {len(scenario.fixed_goals)} fixed goals")
         goals = torch.tensor(scenario.fixed_goals, dtype=torch.float64).expand(b, k, 3).clone()
     else:
         goals = _uniform((b, k, 3), GOAL_LOW, GOAL_HIGH, generator)
-        if not 0.0 <= scenario.high_goal_share <= 1.0:
-            raise ValueError(f"high_goal_share must be in [0, 1], got {scenario.high_goal_share}")
         if scenario.high_goal_share > 0:  # folding the lower half of z onto the upper keeps those goals uniform
             low, high = GOAL_LOW[2], GOAL_HIGH[2]
             middle = (low + high) / 2

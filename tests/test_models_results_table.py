@@ -37,6 +37,7 @@ def test_targets_are_judged_from_the_measured_numbers(tmp_path):
     assert rows["move_wind"].endswith("| no |")
     assert rows["keep"].endswith("| no |") and "within 5 at every step 99%" in rows["keep"]
     assert rows["energy"].endswith("| yes |") and "(2000 after move)" in rows["energy"]
+    assert "against move: volume cut 73.3%, mean distance 1.47x" in rows["energy"]
     assert "not evaluated" in rows["two_objects"]
 
 
