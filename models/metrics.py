@@ -87,6 +87,18 @@ def emitted_volume(outputs: torch.Tensor) -> torch.Tensor:
     return outputs.flatten(1).mean(dim=1)
 
 
+def emitter_change(outputs: torch.Tensor) -> torch.Tensor:
+    """[B]: mean |u_k - u_{k-1}| over the steps and the emitters: 0 for steady jets, 1 for all-on/all-off flicker."""
+    return (outputs[:, 1:] - outputs[:, :-1]).abs().flatten(1).mean(dim=1)
+
+
+def velocity_reversal_share(positions: torch.Tensor) -> torch.Tensor:
+    """[B, K]: share of steps whose displacement points against the previous one's (a sphere shaken back and forth
+    at every step scores 1, a smooth path 0)."""
+    steps = positions[:, 1:] - positions[:, :-1]  # [B, T, K, 3]
+    return ((steps[:, 1:] * steps[:, :-1]).sum(dim=-1) < 0).double().mean(dim=1)
+
+
 def on_their_sides(positions: torch.Tensor) -> torch.Tensor:
     """[B] bool: two objects, sphere 1 ends at x <= 15 and sphere 2 at x >= 85."""
     final_x = positions[:, -1, :, 0]  # [B, K]
@@ -142,6 +154,8 @@ def summarise(positions: torch.Tensor, goals: torch.Tensor, outputs: torch.Tenso
         "median_horizontal_distance_by_step": median_horizontal_distance_by_step(positions, goals),
         "off_table_final": off_table(positions).double().mean().item(),
         "emitted_volume_mean": emitted_volume(outputs).mean().item(),
+        "emitter_change_mean": emitter_change(outputs).mean().item(),
+        "velocity_reversal_share": velocity_reversal_share(positions).mean().item(),
     }
     one_sphere = positions.shape[2] == 1
     if one_sphere:

@@ -10,6 +10,8 @@ eq. (loss) through the last `backprop_steps` (truncated BPTT):
     L = |x_N - g|^2 + alpha * sum_k |x_k - g|^2 + beta * sum_k |u_k|^2,   alpha = 1 / N,
 
 summed over spheres, averaged over the batch, k running over the backpropagated window of N steps.
+`--smoothness` adds gamma * sum_k |u_k - u_{k-1}|^2 (not in the paper; 0 by default): the trained policies
+hold a sphere by switching emitters on and off at alternate steps, which shakes it (README, Results).
 Every iteration's randomness (episodes, length, dropout) is seeded by (seed, rank, iteration), so a resumed
 run replays exactly what an uninterrupted one would have done. The policy sees only sphere state, so most
 iterations can run on a coarse grid and the last `final_iterations` on the paper's 32^3 (curriculum).
@@ -52,6 +54,7 @@ class TrainConfig:
     lr_final: float | None = None  # cosine decay to this at the last iteration (of `iterations`); None: constant lr
     grad_clip: float = 1.0  # max global gradient norm
     beta: float | None = None  # energy weight; None: the task's (0.001, energy 0.02)
+    smoothness: float = 0.0  # weight gamma of sum_k |u_k - u_{k-1}|^2, the emitters' step-to-step change
     episodes: str = "train"  # "train": the task's training mix of starts and winds; "eval": its evaluated
     high_goal_share: float | None = None  # share of episodes with goal z in the upper half; None: the task's (0)
     seed: int = 0  # seeds the initial weights and every iteration's episodes
@@ -68,8 +71,9 @@ class TrainConfig:
 
 
 def _episode_loss(policy, world: sim.World, scenario: Scenario, cfg: TrainConfig, beta: float, generator, device):
-    """Run one batch of episodes; returns (loss, final distance [B, K], emitted volume [B]) for the
-    backpropagated window (the volume: mean emitter output, as models.metrics.emitted_volume)."""
+    """Run one batch of episodes; returns (loss, final distance [B, K], emitted volume [B], emitter change [B])
+    for the backpropagated window (the volume: mean emitter output, as models.metrics.emitted_volume; the change:
+    mean |u_k - u_{k-1}|, as models.metrics.emitter_change)."""
     dtype = world.dtype
     episodes = sample_episodes(scenario, cfg.batch_size, generator, world.cfg)
     steps = int(torch.randint(cfg.min_steps, cfg.max_steps + 1, (1,), generator=generator))
@@ -81,26 +85,34 @@ def _episode_loss(policy, world: sim.World, scenario: Scenario, cfg: TrainConfig
     )
     module = policy.module if hasattr(policy, "module") else policy
     h = module.initial_hidden(cfg.batch_size)  # [B, M_h, G, G]
+    previous = None  # the last step's outputs [B, G, G], for the smoothness term
 
     with torch.no_grad():  # warm-up: no graph kept
         for _ in range(steps - cfg.backprop_steps):
-            outputs, h = policy(state.positions, state.velocities, goals, h)
-            state = world.step(state, outputs)
+            previous, h = policy(state.positions, state.velocities, goals, h)
+            state = world.step(state, previous)
     state, h = state.detach(), h.detach()
 
     window = min(cfg.backprop_steps, steps)
     path = torch.zeros(cfg.batch_size, device=device, dtype=dtype)  # sum_k |x_k - g|^2, [B]
     energy = torch.zeros_like(path)  # sum_k |u_k|^2, [B]
     volume = torch.zeros_like(path)  # sum_k mean(u_k), [B]
+    change = torch.zeros_like(path)  # sum_k |u_k - u_{k-1}|^2, [B]
+    change_mean = torch.zeros_like(path)  # sum_k mean(|u_k - u_{k-1}|), [B]
     for _ in range(window):
         outputs, h = policy(state.positions, state.velocities, goals, h)  # [B, G, G]
         state = world.step(state, outputs)
         path = path + ((state.positions - goals) ** 2).sum(dim=(1, 2))
         energy = energy + (outputs**2).sum(dim=(1, 2))
         volume = volume + outputs.detach().mean(dim=(1, 2))
+        if previous is not None:
+            change = change + ((outputs - previous) ** 2).sum(dim=(1, 2))
+            change_mean = change_mean + (outputs - previous).detach().abs().mean(dim=(1, 2))
+        previous = outputs
     final = ((state.positions - goals) ** 2).sum(dim=(1, 2))  # [B]
-    loss = (final + path / window + beta * energy).mean()
-    return loss, (state.positions - goals).detach().norm(dim=-1), volume / window
+    loss = (final + path / window + beta * energy + cfg.smoothness * change).mean()
+    changes = window if steps > window else window - 1
+    return loss, (state.positions - goals).detach().norm(dim=-1), volume / window, change_mean / max(changes, 1)
 
 
 def learning_rate(cfg: TrainConfig, iteration: int) -> float:
@@ -240,6 +252,8 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
     cfg = config if checkpoint is None else _resumed_config(checkpoint, config, task, checkpoint_path)
     if not cfg.min_steps <= cfg.max_steps or cfg.backprop_steps < 1 or cfg.backprop_steps > cfg.min_steps:
         raise ValueError("need 1 <= backprop_steps <= min_steps <= max_steps")
+    if not cfg.smoothness >= 0:
+        raise ValueError(f"smoothness must be >= 0, got {cfg.smoothness}")
     if cfg.episodes not in ("train", "eval"):
         raise ValueError(f"episodes must be 'train' or 'eval', got '{cfg.episodes}'")
     scenario = spec.train if cfg.episodes == "train" else spec.eval
@@ -306,7 +320,9 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
                 device=device,
             )
         _seed_iteration(cfg.seed, rank, iteration, generator)
-        loss, distance, volume = _episode_loss(model, worlds[resolution], scenario, cfg, beta, generator, device)
+        loss, distance, volume, change = _episode_loss(
+            model, worlds[resolution], scenario, cfg, beta, generator, device
+        )
         for group in optimizer.param_groups:
             group["lr"] = learning_rate(cfg, iteration)
         optimizer.zero_grad(set_to_none=True)
@@ -319,6 +335,7 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
             "loss": loss.item(),
             "final_distance": distance.mean().item(),
             "emitted_volume": volume.mean().item(),
+            "emitter_change": change.mean().item(),
             "grad_norm": grad_norm.item(),
             "lr": optimizer.param_groups[0]["lr"],
             "resolution": resolution,
@@ -346,6 +363,7 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
                             "resolution": resolution,
                             "batch_size": cfg.batch_size * world_size,
                             "beta": beta,
+                            "smoothness": cfg.smoothness,
                             "lr": cfg.lr,
                             "lr_final": cfg.lr_final,
                             "init_from": init_from,

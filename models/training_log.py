@@ -35,6 +35,15 @@ def read_log(path: pathlib.Path) -> list[dict]:
     return [records[i] for i in sorted(records)]
 
 
+# Logged by later versions of models.train only: a block's mean is reported where every record has the key.
+OPTIONAL_COLUMNS = ("emitted_volume", "emitter_change")
+
+
+def _mean_if_logged(records: list[dict], key: str) -> float | None:
+    values = [r[key] for r in records if key in r]
+    return statistics.fmean(values) if len(values) == len(records) else None
+
+
 def summarise(records: list[dict], block: int = 100) -> dict:
     """Cost and learning curve of a run; `block` iterations per point of the curve."""
     if not records:
@@ -44,14 +53,13 @@ def summarise(records: list[dict], block: int = 100) -> dict:
     for first in range(0, len(records), block):
         chunk = records[first : first + block]
         distances = [r["final_distance"] for r in chunk]
-        volumes = [r["emitted_volume"] for r in chunk if "emitted_volume" in r]  # older runs did not log it
         curve.append(
             {
                 "first_iteration": records[first]["iteration"],
                 "iterations": len(distances),
                 "final_distance_median": statistics.median(distances),
                 "final_distance_mean": statistics.fmean(distances),
-                "emitted_volume_mean": statistics.fmean(volumes) if len(volumes) == len(chunk) else None,
+                **{f"{key}_mean": _mean_if_logged(chunk, key) for key in OPTIONAL_COLUMNS},
             }
         )
     return {
@@ -92,13 +100,13 @@ def main(run_dir: pathlib.Path = pathlib.Path("runs/move"), block: int = 100, ou
         f"{summary['seconds_per_iteration_median']:.2f} s/iteration (median; mean "
         f"{summary['seconds_per_iteration_mean']:.2f}), {summary['total_hours']:.2f} h in all"
     )
-    print("\n| iterations | final distance, median | mean | emitted volume |\n|---|---|---|---|")
+    print("\n| iterations | final distance, median | mean | emitted volume | emitter change |\n|---|---|---|---|---|")
     for c in summary["curve"]:
         last = c["first_iteration"] + c["iterations"] - 1
-        volume = "-" if c["emitted_volume_mean"] is None else f"{c['emitted_volume_mean']:.3f}"
+        optional = ["-" if c[f"{key}_mean"] is None else f"{c[f'{key}_mean']:.3f}" for key in OPTIONAL_COLUMNS]
         print(
             f"| {c['first_iteration']}-{last} | {c['final_distance_median']:.1f} | "
-            f"{c['final_distance_mean']:.1f} | {volume} |"
+            f"{c['final_distance_mean']:.1f} | {' | '.join(optional)} |"
         )
     out = out or RESULTS_DIR / run_dir.name / "learning_curve.png"
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -90,3 +90,21 @@ def test_share_by_goal_height_bands_the_goals_z():
     assert all(band["share"] == 1.0 for band in summary["within_5_final_by_goal_height"].values())
     two = metrics.summarise(positions.repeat(1, 1, 2, 1), goals.repeat(1, 2, 1), torch.zeros(6, 2, 8, 8), "keep")
     assert "within_5_every_step_by_goal_height" not in two  # one sphere's height per episode only
+
+
+def test_emitter_change_and_velocity_reversals_tell_flicker_from_steady_control():
+    steady = torch.full((1, 4, 8, 8), 0.3, dtype=torch.float64)
+    flicker = torch.zeros(1, 4, 8, 8, dtype=torch.float64)
+    flicker[:, 1::2] = 1.0  # all on at every other step
+    assert metrics.emitter_change(steady).item() == 0.0
+    assert metrics.emitter_change(flicker).item() == pytest.approx(1.0)
+    assert metrics.emitter_change(torch.cat([steady, flicker])).shape == (2,)
+
+    smooth = path([0, 0, 10], [1, 0, 10], [2, 0.5, 10], [3, 1, 10])
+    shaken = path([0, 0, 10], [0, 0, 11], [0, 0, 10], [0, 0, 11])  # up, down, up
+    half = path([0, 0, 10], [1, 0, 10], [0, 0, 10], [-1, 0, 10])  # turns back once in two chances
+    assert metrics.velocity_reversal_share(smooth).item() == 0.0
+    assert metrics.velocity_reversal_share(shaken).item() == 1.0
+    assert metrics.velocity_reversal_share(half).item() == pytest.approx(0.5)
+    summary = metrics.summarise(shaken, torch.tensor([[[0.0, 0.0, 10.0]]]), flicker[:, :3], "keep")
+    assert summary["emitter_change_mean"] == pytest.approx(1.0) and summary["velocity_reversal_share"] == 1.0

@@ -29,7 +29,7 @@ def held_out_loss(policy, seed=99):
     generator = torch.Generator().manual_seed(seed)
     policy.eval()
     with torch.no_grad():
-        loss, _, _ = train._episode_loss(policy, world, get_task("keep").eval, cfg, 0.001, generator, "cpu")
+        loss, *_ = train._episode_loss(policy, world, get_task("keep").eval, cfg, 0.001, generator, "cpu")
     return loss.item()
 
 
@@ -81,6 +81,29 @@ def test_cosine_learning_rate_decays_from_lr_to_lr_final(tmp_path):
     assert [r["lr"] for r in read_log(tmp_path)] == pytest.approx([1e-3, 5.5e-4, 1e-4])
     assert all(0.0 < r["emitted_volume"] < 1.0 for r in read_log(tmp_path))  # mean sigmoid output
     assert train.learning_rate(train.TrainConfig(lr=2e-3), 1500) == 2e-3  # no lr_final: constant
+
+
+def test_smoothness_adds_a_penalty_on_the_emitters_step_to_step_change():
+    torch.manual_seed(0)
+    policy = RecurrentConvController(ControllerConfig()).eval()  # no dropout: the same episode each time
+    world = sim.World(sim.SimConfig(resolution=8, smoke=False), batch_size=2)
+
+    def loss_and_change(smoothness):
+        cfg = train.TrainConfig(**{**TINY, "smoothness": smoothness})
+        generator = torch.Generator().manual_seed(5)
+        with torch.no_grad():
+            loss, _, _, change = train._episode_loss(
+                policy, world, get_task("move").train, cfg, 0.001, generator, "cpu"
+            )
+        return loss.item(), change
+
+    plain, change = loss_and_change(0.0)
+    once, _ = loss_and_change(1.0)
+    twice, _ = loss_and_change(2.0)
+    assert (change > 0).all() and (change < 1).all()  # mean |u_k - u_{k-1}| of sigmoid outputs
+    assert once > plain and twice - plain == pytest.approx(2 * (once - plain), rel=1e-4)
+    with pytest.raises(ValueError, match="smoothness must be >= 0"):
+        train.main("move", train.TrainConfig(smoothness=-1.0, **TINY))
 
 
 def test_high_goal_share_overrides_the_task_mix(tmp_path, monkeypatch):

@@ -22,13 +22,16 @@ def test_summary_of_a_hand_made_log(tmp_path):
     assert (tmp_path / "curve.png").stat().st_size > 1000
 
 
-def test_volume_column_only_where_every_record_logged_it(tmp_path):
+def test_optional_columns_only_where_every_record_logged_them(tmp_path):
     rows = [{"iteration": i, "final_distance": 10.0, "seconds": 1.0} for i in range(4)]
     for row, volume in zip(rows[1:], (0.2, 0.3, 0.5)):  # iteration 0 from a run before volumes were logged
         row["emitted_volume"] = volume
+    for row in rows[2:]:  # the emitters' change was logged later still
+        row["emitter_change"] = 0.1
     _write_log(tmp_path / "metrics.jsonl", rows)
     summary = training_log.summarise(training_log.read_log(tmp_path / "metrics.jsonl"), block=2)
     assert [c["emitted_volume_mean"] for c in summary["curve"]] == [None, pytest.approx(0.4)]
+    assert [c["emitter_change_mean"] for c in summary["curve"]] == [None, pytest.approx(0.1)]
 
 
 def test_bad_logs_are_clear_errors(tmp_path):
