@@ -6,8 +6,9 @@ episode, unobserved, of random horizontal direction and magnitude up to a fracti
 
 move and move_wind are served by one policy ("move"), trained on the union of the keep and move scenarios;
 keep and keep_wind by "keep", a specialist fine-tuned from "energy_2000" (the first move policy fine-tuned with
-beta 0.02) on keep episodes only, which holds a sphere better than move and energy_2000, and in wind more often
-than "energy" (README, Results); two_objects has its own; energy by "energy", energy_2000 fine-tuned further
+beta 0.02) on keep episodes only ("keep_300"), then again with half of the goals in the upper half of the height
+range, which holds a sphere better than move and energy_2000, and in wind more often than "energy" (README,
+Results); two_objects has its own; energy by "energy", energy_2000 fine-tuned further
 with beta 0.05 ("energy_b05"), then with beta 0.1 ("energy_b10"), then 0.2.
 """
 
