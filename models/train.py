@@ -11,7 +11,7 @@ eq. (loss) through the last `backprop_steps` (truncated BPTT):
 
 summed over spheres, averaged over the batch, k running over the backpropagated window of N steps.
 `--smoothness` adds gamma * sum_k |u_k - u_{k-1}|^2 (not in the paper; 0 by default): the trained policies
-hold a sphere by switching emitters on and off at alternate steps, which shakes it (README, Results).
+rock a held sphere back and forth from step to step (README, Results), which the path excess counts in full.
 Every iteration's randomness (episodes, length, dropout) is seeded by (seed, rank, iteration), so a resumed
 run replays exactly what an uninterrupted one would have done. The policy sees only sphere state, so most
 iterations can run on a coarse grid and the last `final_iterations` on the paper's 32^3 (curriculum).
@@ -99,6 +99,7 @@ def _episode_loss(policy, world: sim.World, scenario: Scenario, cfg: TrainConfig
     volume = torch.zeros_like(path)  # sum_k mean(u_k), [B]
     change = torch.zeros_like(path)  # sum_k |u_k - u_{k-1}|^2, [B]
     change_mean = torch.zeros_like(path)  # sum_k mean(|u_k - u_{k-1}|), [B]
+    changes = 0  # terms in those sums: one fewer than the window's steps without a warm-up
     for _ in range(window):
         outputs, h = policy(state.positions, state.velocities, goals, h)  # [B, G, G]
         state = world.step(state, outputs)
@@ -108,10 +109,10 @@ def _episode_loss(policy, world: sim.World, scenario: Scenario, cfg: TrainConfig
         if previous is not None:
             change = change + ((outputs - previous) ** 2).sum(dim=(1, 2))
             change_mean = change_mean + (outputs - previous).detach().abs().mean(dim=(1, 2))
+            changes += 1
         previous = outputs
     final = ((state.positions - goals) ** 2).sum(dim=(1, 2))  # [B]
     loss = (final + path / window + beta * energy + cfg.smoothness * change).mean()
-    changes = window if steps > window else window - 1
     return loss, (state.positions - goals).detach().norm(dim=-1), volume / window, change_mean / max(changes, 1)
 
 
