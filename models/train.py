@@ -107,8 +107,9 @@ def _episode_loss(policy, world: sim.World, scenario: Scenario, cfg: TrainConfig
         energy = energy + (outputs**2).sum(dim=(1, 2))
         volume = volume + outputs.detach().mean(dim=(1, 2))
         if previous is not None:
-            change = change + ((outputs - previous) ** 2).sum(dim=(1, 2))
-            change_mean = change_mean + (outputs - previous).detach().abs().mean(dim=(1, 2))
+            difference = outputs - previous  # [B, G, G]
+            change = change + (difference**2).sum(dim=(1, 2))
+            change_mean = change_mean + difference.detach().abs().mean(dim=(1, 2))
             changes += 1
         previous = outputs
     final = ((state.positions - goals) ** 2).sum(dim=(1, 2))  # [B]
