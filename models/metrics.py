@@ -99,10 +99,15 @@ def velocity_reversal_share(positions: torch.Tensor) -> torch.Tensor:
     return ((steps[:, 1:] * steps[:, :-1]).sum(dim=-1) < 0).double().mean(dim=1)
 
 
-def on_their_sides(positions: torch.Tensor) -> torch.Tensor:
-    """[B] bool: two objects, sphere 1 ends at x <= 15 and sphere 2 at x >= 85."""
+def on_its_side(positions: torch.Tensor) -> torch.Tensor:
+    """[B, 2] bool: two objects, sphere 1 ends at x <= 15, sphere 2 at x >= 85."""
     final_x = positions[:, -1, :, 0]  # [B, K]
-    return (final_x[:, 0] <= LEFT_SIDE) & (final_x[:, 1] >= RIGHT_SIDE)
+    return torch.stack([final_x[:, 0] <= LEFT_SIDE, final_x[:, 1] >= RIGHT_SIDE], dim=1)
+
+
+def on_their_sides(positions: torch.Tensor) -> torch.Tensor:
+    """[B] bool: two objects, both spheres end on their sides."""
+    return on_its_side(positions).all(dim=1)
 
 
 def share_by_goal_height(
@@ -171,4 +176,5 @@ def summarise(positions: torch.Tensor, goals: torch.Tensor, outputs: torch.Tenso
         summary["path_excess_percent"] = _stats(path_excess_percent(positions).flatten())
     if task_kind == "two_objects":
         summary["on_their_sides"] = on_their_sides(positions).double().mean().item()
+        summary["on_its_side_by_sphere"] = on_its_side(positions).double().mean(dim=0).tolist()
     return summary

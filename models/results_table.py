@@ -52,6 +52,9 @@ def describe(summary: dict) -> str:
         parts.append(f"excess {summary['path_excess_percent']['median']:.1f}%")
     if "on_their_sides" in summary:
         parts.append(f"both on their side {100 * summary['on_their_sides']:.0f}%")
+    if "on_its_side_by_sphere" in summary:  # absent from metrics written before it existed
+        first, second = (100 * share for share in summary["on_its_side_by_sphere"])
+        parts.append(f"sphere 1 / 2 on its side {first:.0f}% / {second:.0f}%")
     parts.append(f"volume {summary['emitted_volume_mean']:.2f}")
     return "; ".join(parts)
 

@@ -65,6 +65,7 @@ def test_two_objects_and_keep_metrics(policy_dir, tmp_path):
     two = tmp_path / "two"
     models.save_policy(models.RecurrentConvController(models.ControllerConfig(num_spheres=2)), two)
     result = run(str(two), tmp_path / "t", task="two_objects", long_steps=0)
-    assert 0 <= result["steps_10"]["on_their_sides"] <= 1
+    sides = result["steps_10"]
+    assert 0 <= sides["on_their_sides"] <= min(sides["on_its_side_by_sphere"]) <= 1
     with pytest.raises(ValueError, match="controls 1 sphere"):
         run(policy_dir, tmp_path / "x", task="two_objects")

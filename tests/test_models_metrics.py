@@ -40,6 +40,7 @@ def test_two_objects_sides():
     positions[:, -1, 0, 0] = torch.tensor([10.0, 15.0, 20.0])
     positions[:, -1, 1, 0] = torch.tensor([90.0, 84.0, 95.0])
     assert metrics.on_their_sides(positions).tolist() == [True, False, False]
+    assert metrics.on_its_side(positions).tolist() == [[True, True], [True, False], [False, True]]
 
 
 def test_summaries():

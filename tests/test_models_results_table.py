@@ -42,8 +42,8 @@ def test_targets_are_judged_from_the_measured_numbers(tmp_path):
 
 
 def test_two_objects_share(tmp_path):
-    _write(tmp_path, "two_objects", _summary(30.0, excess=5.0, on_their_sides=0.96))
-    assert "both on their side 96%" in results_table.table(tmp_path)
+    _write(tmp_path, "two_objects", _summary(30.0, excess=5.0, on_their_sides=0.96, on_its_side_by_sphere=[0.97, 0.99]))
+    assert "both on their side 96%; sphere 1 / 2 on its side 97% / 99%" in results_table.table(tmp_path)
     assert results_table.target_met("two_objects", _summary(30.0, on_their_sides=0.9), None) == "no"
 
 
