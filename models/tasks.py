@@ -4,12 +4,12 @@ Goals lie where a user can drag one in the playground: x, y in [15, 85], z in [1
 table (resting, z = radius), at the goal, or in the air, at rest or moving. The wind is constant through an
 episode, unobserved, of random horizontal direction and magnitude up to a fraction of the max emitter speed.
 
-move and move_wind are served by one policy ("move"), trained on the union of the keep and move scenarios; keep and
-keep_wind by "keep", a specialist fine-tuned from "energy_2000" (the first move policy fine-tuned with beta 0.02)
-on keep episodes only ("keep_300"), then again with half of the goals in the upper half of the height range, which
-holds a sphere better than move and energy_2000, and in wind more often than "energy" (README, Results);
-two_objects has its own; energy by "energy", energy_2000 fine-tuned further with beta 0.05 ("energy_b05"), then
-with beta 0.1 ("energy_b10"), then 0.2.
+move and move_wind are served by one policy ("move"), trained on the union of the keep and move scenarios; energy by
+"energy", energy_2000 (the first move policy fine-tuned with beta 0.02) fine-tuned further with beta 0.05
+("energy_b05"), then with beta 0.1 ("energy_b10"), then 0.2 ("energy_b20"); keep and keep_wind by "keep", a
+specialist fine-tuned from energy_b20 on keep episodes only, half of their goals in the upper half of the height
+range ("keep_e20"), which holds a sphere better than move and the earlier specialists, and in wind more often than
+"energy" (README, Results); two_objects has its own.
 """
 
 from __future__ import annotations
