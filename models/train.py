@@ -12,6 +12,9 @@ eq. (loss) through the last `backprop_steps` (truncated BPTT):
 summed over spheres, averaged over the batch, k running over the backpropagated window of N steps.
 `--smoothness` adds gamma * sum_k |u_k - u_{k-1}|^2 (not in the paper; 0 by default): the trained policies
 rock a held sphere back and forth from step to step (README, Results), which the path excess counts in full.
+`--excursion` adds (epsilon / N) * sum_k max(|x_k - g| - r, 0)^2 per sphere, r = `--excursion-radius` (not in
+the paper; 0 by default): the keep target counts an episode as failed at its first step beyond 5 units, however
+brief, and the squared distance alone weighs such an excursion little against a near miss held throughout.
 Every iteration's randomness (episodes, length, dropout) is seeded by (seed, rank, iteration), so a resumed
 run replays exactly what an uninterrupted one would have done. The policy sees only sphere state, so most
 iterations can run on a coarse grid and the last `final_iterations` on the paper's 32^3 (curriculum).
@@ -55,6 +58,8 @@ class TrainConfig:
     grad_clip: float = 1.0  # max global gradient norm
     beta: float | None = None  # energy weight; None: the task's (0.001, energy 0.02)
     smoothness: float = 0.0  # weight gamma of sum_k |u_k - u_{k-1}|^2, the emitters' step-to-step change
+    excursion: float = 0.0  # weight epsilon of (1/N) sum_k max(|x_k - g| - excursion_radius, 0)^2
+    excursion_radius: float = 3.0  # distance from the goal, units, beyond which the excursion term counts
     episodes: str = "train"  # "train": the task's training mix of starts and winds; "eval": its evaluated
     high_goal_share: float | None = None  # share of episodes with goal z in the upper half; None: the task's (0)
     seed: int = 0  # seeds the initial weights and every iteration's episodes
@@ -99,11 +104,16 @@ def _episode_loss(policy, world: sim.World, scenario: Scenario, cfg: TrainConfig
     volume = torch.zeros_like(path)  # sum_k mean(u_k), [B]
     change = torch.zeros_like(path)  # sum_k |u_k - u_{k-1}|^2, [B]
     change_mean = torch.zeros_like(path)  # sum_k mean(|u_k - u_{k-1}|), [B]
+    excursion = torch.zeros_like(path)  # sum_k max(|x_k - g| - r, 0)^2, [B]
     changes = 0  # terms in those sums: one fewer than the window's steps without a warm-up
     for _ in range(window):
         outputs, h = policy(state.positions, state.velocities, goals, h)  # [B, G, G]
         state = world.step(state, outputs)
-        path = path + ((state.positions - goals) ** 2).sum(dim=(1, 2))
+        squared = ((state.positions - goals) ** 2).sum(dim=-1)  # [B, K]
+        path = path + squared.sum(dim=1)
+        if cfg.excursion > 0:  # the clamp keeps the norm's gradient finite at the goal itself
+            beyond = torch.relu(squared.clamp_min(1e-12).sqrt() - cfg.excursion_radius)
+            excursion = excursion + (beyond**2).sum(dim=1)
         energy = energy + (outputs**2).sum(dim=(1, 2))
         volume = volume + outputs.detach().mean(dim=(1, 2))
         if previous is not None:
@@ -113,7 +123,7 @@ def _episode_loss(policy, world: sim.World, scenario: Scenario, cfg: TrainConfig
             changes += 1
         previous = outputs
     final = ((state.positions - goals) ** 2).sum(dim=(1, 2))  # [B]
-    loss = (final + path / window + beta * energy + cfg.smoothness * change).mean()
+    loss = (final + (path + cfg.excursion * excursion) / window + beta * energy + cfg.smoothness * change).mean()
     return loss, (state.positions - goals).detach().norm(dim=-1), volume / window, change_mean / max(changes, 1)
 
 
@@ -256,6 +266,8 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
         raise ValueError("need 1 <= backprop_steps <= min_steps <= max_steps")
     if not cfg.smoothness >= 0:
         raise ValueError(f"smoothness must be >= 0, got {cfg.smoothness}")
+    if not (cfg.excursion >= 0 and cfg.excursion_radius >= 0):
+        raise ValueError(f"excursion and excursion_radius must be >= 0, got {cfg.excursion}, {cfg.excursion_radius}")
     if cfg.episodes not in ("train", "eval"):
         raise ValueError(f"episodes must be 'train' or 'eval', got '{cfg.episodes}'")
     scenario = spec.train if cfg.episodes == "train" else spec.eval
@@ -366,6 +378,7 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
                             "batch_size": cfg.batch_size * world_size,
                             "beta": beta,
                             "smoothness": cfg.smoothness,
+                            "excursion": [cfg.excursion, cfg.excursion_radius],
                             "lr": cfg.lr,
                             "lr_final": cfg.lr_final,
                             "init_from": init_from,

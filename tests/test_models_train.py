@@ -106,6 +106,26 @@ def test_smoothness_adds_a_penalty_on_the_emitters_step_to_step_change():
         train.main("move", train.TrainConfig(smoothness=-1.0, **TINY))
 
 
+def test_excursion_adds_a_penalty_only_beyond_its_radius():
+    torch.manual_seed(0)
+    policy = RecurrentConvController(ControllerConfig()).eval()
+    world = sim.World(sim.SimConfig(resolution=8, smoke=False), batch_size=2)
+
+    def loss(excursion, radius=0.0):
+        cfg = train.TrainConfig(**{**TINY, "excursion": excursion, "excursion_radius": radius})
+        generator = torch.Generator().manual_seed(5)  # move starts on the table, far from the goal
+        with torch.no_grad():
+            return train._episode_loss(policy, world, get_task("move").eval, cfg, 0.001, generator, "cpu")[0].item()
+
+    plain = loss(0.0)
+    assert loss(1.0, radius=1000.0) == plain  # every sphere within the radius: nothing added
+    once, twice = loss(1.0), loss(2.0)
+    assert once > loss(1.0, radius=5.0) > plain
+    assert twice - plain == pytest.approx(2 * (once - plain), rel=1e-4)
+    with pytest.raises(ValueError, match="excursion and excursion_radius must be >= 0"):
+        train.main("move", train.TrainConfig(excursion_radius=-1.0, **TINY))
+
+
 def test_high_goal_share_overrides_the_task_mix(tmp_path, monkeypatch):
     drawn = []
 
