@@ -16,6 +16,9 @@ WITHIN = 5.0  # domain units: the paper's tolerance
 LEFT_SIDE, RIGHT_SIDE = 15.0, 85.0  # two objects: sphere 1 must end at x <= 15, sphere 2 at x >= 85
 # The goals' z range (models.tasks) in 5-unit bands: 15, 20, ..., 50.
 GOAL_HEIGHT_EDGES = tuple(float(z) for z in range(int(GOAL_LOW[2]), int(GOAL_HIGH[2]) + 1, 5))
+# Goal regions: "edge" goals lie within EDGE_BAND of the table's side in x or y (the goals' xy range is 15-85),
+# "high" goals at or above HIGH_GOAL (the goals' z range is 15-50).
+EDGE_BAND, HIGH_GOAL = 30.0, 30.0
 
 
 def distances(positions: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
@@ -130,6 +133,57 @@ def share_by_goal_height(
     return bands
 
 
+def share_by_goal_region(success: torch.Tensor, goals: torch.Tensor, domain_size: float = 100.0) -> dict[str, dict]:
+    """success [B] bool, goals [B, 1, 3] -> {"centre, low": {"episodes": n, "share": s}, ...}.
+
+    Crosses where the goal lies on the table (edge: within EDGE_BAND of a side in x or y; centre: the rest)
+    with its height (low: z < HIGH_GOAL; high: the rest); regions without episodes are left out.
+    """
+    xy, z = goals[:, 0, :2], goals[:, 0, 2]
+    to_side = torch.minimum(xy, domain_size - xy).amin(dim=-1)  # [B]
+    regions = {}
+    for place, at_place in (("centre", to_side >= EDGE_BAND), ("edge", to_side < EDGE_BAND)):
+        for level, at_level in (("low", z < HIGH_GOAL), ("high", z >= HIGH_GOAL)):
+            inside = at_place & at_level
+            if inside.any():
+                regions[f"{place}, {level}"] = {
+                    "episodes": int(inside.sum()),
+                    "share": success[inside].double().mean().item(),
+                }
+    return regions
+
+
+def first_exits(positions: torch.Tensor, goals: torch.Tensor, domain_size: float = 100.0) -> dict:
+    """How held spheres (one per episode) first leave the 5-unit ball around their goal.
+
+    For every episode that leaves it: the step, and the direction of the error at that step: "above" or "below"
+    the goal when the height error is the larger part, otherwise "inward" (towards the table's centre) or
+    "outward". Returns {"episodes": n, "median_step": s, "above": share, "below": ..., "inward": ..., "outward": ...}
+    with the shares over the n episodes that left; n = 0 gives only {"episodes": 0}.
+    """
+    error = positions[:, :, 0] - goals[:, None, 0]  # [B, T+1, 3]
+    outside = error.norm(dim=-1) >= WITHIN  # [B, T+1]
+    left = outside.any(dim=1)  # [B]
+    if not left.any():
+        return {"episodes": 0}
+    step = outside.int().argmax(dim=1)[left]  # [n], the first step outside
+    at_exit = error[left].gather(1, step[:, None, None].expand(-1, 1, 3))[:, 0]  # [n, 3]
+    towards_centre = domain_size / 2 - goals[left, 0, :2]  # [n, 2]
+    vertical = at_exit[:, 2].abs() >= at_exit[:, :2].norm(dim=-1)
+    inward = (at_exit[:, :2] * towards_centre).sum(dim=-1) > 0
+    directions = {
+        "above": vertical & (at_exit[:, 2] > 0),
+        "below": vertical & (at_exit[:, 2] <= 0),
+        "inward": ~vertical & inward,
+        "outward": ~vertical & ~inward,
+    }
+    return {
+        "episodes": int(left.sum()),
+        "median_step": torch.quantile(step.double(), 0.5).item(),
+        **{name: chosen.double().mean().item() for name, chosen in directions.items()},
+    }
+
+
 def _stats(values: torch.Tensor) -> dict:
     values = values[torch.isfinite(values)].double()
     if values.numel() == 0:
@@ -172,6 +226,8 @@ def summarise(positions: torch.Tensor, goals: torch.Tensor, outputs: torch.Tenso
         summary["within_5_every_step"] = held.double().mean().item()
         if one_sphere:
             summary["within_5_every_step_by_goal_height"] = share_by_goal_height(held, goals)
+            summary["within_5_every_step_by_goal_region"] = share_by_goal_region(held, goals)
+            summary["first_exits"] = first_exits(positions, goals)
     else:
         summary["path_excess_percent"] = _stats(path_excess_percent(positions).flatten())
     if task_kind == "two_objects":

@@ -4,7 +4,9 @@ Free fall from z = 30 with every emitter off; the four emitters under a resting,
 (highest z reached in 200 steps); the same four at a steady 0.5 and 0.6 starting from z = 30 (z after 300 steps);
 a lopsided pattern, the four emitters just on the sphere's -x side at full output (x moved in 200 steps); and
 the four under the centre at 0.6 with the sphere starting 1 or 4 units off centre in x at z = 30 (its x offset
-every 50 steps), which shows whether the jets' sideways push restores a hovering sphere or throws it out.
+every 50 steps), which shows whether the jets' sideways push restores a hovering sphere or throws it out;
+and a sphere released at z = 30 above the middle of four emitters at 0.6 at the table's centre and towards its
++x side (its x drift every 50 steps), which shows how the open sides pull plumes near them.
 """
 
 from __future__ import annotations
@@ -35,6 +37,12 @@ def _trajectory(world: World, start, outputs: torch.Tensor, steps: int) -> torch
     return torch.stack(positions)  # [steps, 3]
 
 
+# Four emitters around x = 50 (the centre), 75 and 87.5 (the last two tiles before the +x side), at y = 50.
+PATCH_AT_X = {
+    50.0: UNDER_CENTRE,
+    75.0: [(5, 3), (5, 4), (6, 3), (6, 4)],
+    87.5: [(6, 3), (6, 4), (7, 3), (7, 4)],
+}
 OFF_CENTRE_STEPS = 300
 OFF_CENTRE_EVERY = 50
 
@@ -44,6 +52,15 @@ def _off_centre_offsets(world: World, offset: float) -> list[float]:
     x = _trajectory(world, [50.0 + offset, 50.0, 30.0], _pattern(UNDER_CENTRE, 0.6), OFF_CENTRE_STEPS)[:, 0]
     x = torch.cat([torch.tensor([50.0 + offset]), x])
     return [round(float(v) - 50, 2) for v in x[::OFF_CENTRE_EVERY]]
+
+
+def _patch_drifts(world: World) -> dict[float, list[float]]:
+    """x drift of a sphere released at (x, 50, 30) above the PATCH_AT_X[x] emitters at 0.6, every 50 steps."""
+    drifts = {}
+    for x, cells in PATCH_AT_X.items():
+        path = _trajectory(world, [x, 50.0, 30.0], _pattern(cells, 0.6), OFF_CENTRE_STEPS)[:, 0]
+        drifts[x] = [round(float(v) - x, 2) for v in torch.cat([torch.tensor([x]), path])[::OFF_CENTRE_EVERY]]
+    return drifts
 
 
 def calibrate(resolution: int) -> dict:
@@ -64,6 +81,7 @@ def calibrate(resolution: int) -> dict:
         "hover_z_after_300": hover,
         "lopsided_push_x_200": float(push),
         "off_centre_x_every_50": {offset: _off_centre_offsets(world, offset) for offset in (1.0, 4.0)},
+        "patch_drift_x_every_50": _patch_drifts(world),
     }
 
 

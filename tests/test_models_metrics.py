@@ -93,6 +93,36 @@ def test_share_by_goal_height_bands_the_goals_z():
     assert "within_5_every_step_by_goal_height" not in two  # one sphere's height per episode only
 
 
+def test_share_by_goal_region_splits_edge_from_centre_and_low_from_high():
+    goals = torch.tensor(
+        [[50.0, 50.0, 20.0], [50.0, 50.0, 45.0], [84.0, 50.0, 45.0], [50.0, 20.0, 45.0], [70.0, 70.0, 29.9]],
+        dtype=torch.float64,
+    )[:, None]
+    success = torch.tensor([True, True, False, True, False])
+    regions = metrics.share_by_goal_region(success, goals)
+    assert list(regions) == ["centre, low", "centre, high", "edge, high"]  # (70, 70) is 30 from the side
+    assert regions["centre, low"] == {"episodes": 2, "share": 0.5}
+    assert regions["edge, high"] == {"episodes": 2, "share": 0.5}
+
+
+def test_first_exits_name_the_direction_a_held_sphere_leaves_in():
+    goals = torch.tensor([[20.0, 50.0, 40.0], [20.0, 50.0, 40.0], [80.0, 50.0, 20.0], [50.0, 50.0, 30.0]])
+    positions = goals[:, None, None].repeat(1, 5, 1, 1).double()  # B=4, T+1=5, K=1, all held
+    positions[0, 2:, 0, 2] += 6.0  # rises out at step 2
+    positions[1, 3:, 0, 0] += 5.5  # slides towards the centre (+x from x = 20) at step 3
+    positions[2, 1:, 0, 0] += 7.0  # slides outwards (+x from x = 80) at step 1
+    positions[2, 1:, 0, 2] -= 6.0  # and sinks, less than it slides
+    exits = metrics.first_exits(positions, goals[:, None].double())
+    assert exits == {
+        "episodes": 3, "median_step": 2.0, "above": pytest.approx(1 / 3), "below": 0.0,
+        "inward": pytest.approx(1 / 3), "outward": pytest.approx(1 / 3),
+    }  # fmt: skip
+    assert metrics.first_exits(positions[3:], goals[3:, None].double()) == {"episodes": 0}
+    summary = metrics.summarise(positions, goals[:, None].double(), torch.zeros(4, 4, 8, 8), "keep")
+    assert summary["first_exits"] == exits
+    assert summary["within_5_every_step_by_goal_region"]["edge, high"] == {"episodes": 2, "share": 0.0}
+
+
 def test_emitter_change_and_velocity_reversals_tell_flicker_from_steady_control():
     steady = torch.full((1, 4, 8, 8), 0.3, dtype=torch.float64)
     flicker = torch.zeros(1, 4, 8, 8, dtype=torch.float64)

@@ -29,3 +29,11 @@ def test_off_centre_sphere_mirrored_across_the_jets_moves_as_the_mirror_image(ro
     mirrored = _off_centre_offsets(world, -1.0)
     assert mirrored == [-x for x in row["off_centre_x_every_50"][1.0]]
     assert any(abs(x + 1.0) > 0.1 for x in mirrored[1:])  # it moved away from its start
+
+
+def test_a_plume_at_the_centre_keeps_its_sphere_and_one_by_the_open_side_moves_it(row):
+    drifts = row["patch_drift_x_every_50"]
+    assert set(drifts) == {50.0, 75.0, 87.5}
+    assert all(abs(x) < 1e-6 for x in drifts[50.0])  # the centred patch is mirror-symmetric in x
+    for x in (75.0, 87.5):  # next to the open +x side the symmetry is gone
+        assert len(drifts[x]) == 7 and any(abs(v) > 0.1 for v in drifts[x][1:])

@@ -1,0 +1,130 @@
+"""Open-loop emitter sequences optimised through the simulator: what any controller could do on an episode.
+
+    fluid-streams open-loop --task keep --episodes 95 93 36 49 --steps 250
+
+Draws the seeded evaluation episodes of `fluid-streams eval` (same seed, same order), picks some by index, rolls
+the task's policy out on them for a warm start, then optimises each episode's T x 64 emitter outputs directly:
+Adam on their logits, the gradient taken through the whole rollout (each step recomputed in the backward pass,
+so 250 steps of 4 episodes fit in about 1.5 GB at 32^3). The loss counts how far each sphere strays beyond
+`margin` units of its goal, at every step. An episode the optimiser holds within 5 units is one that some
+sequence of outputs holds; one it cannot hold is evidence, not proof (the optimiser is local), that the
+simulator does not allow it. Writes results/open_loop/<task>.json.
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import time
+
+import torch
+import tyro
+
+import sim
+from models import metrics
+from models.evaluate import RESULTS_DIR, rollout
+from models.pretrained import load_pretrained
+from models.tasks import Episodes, get_task, sample_episodes
+from sim.rollout import advance
+
+
+def held_distances(world: sim.World, episodes: Episodes, logits: torch.Tensor) -> torch.Tensor:
+    """Distance to the goal after each step under outputs sigmoid(logits) [B, T, G, G]: [B, T, K]."""
+    dtype = world.dtype
+    state = world.reset(positions=episodes.positions.to(dtype), velocities=episodes.velocities.to(dtype),
+                        wind=episodes.wind.to(dtype))  # fmt: skip
+    goals = episodes.goals.to(dtype)
+    distances = []
+    for k in range(logits.shape[1]):
+        state = advance(world, state, torch.sigmoid(logits[:, k]), recompute=True)
+        distances.append((state.positions - goals).norm(dim=-1))
+    return torch.stack(distances, dim=1)
+
+
+def straying_loss(distances: torch.Tensor, margin: float) -> torch.Tensor:
+    """Per episode, mean over steps of max(d - margin, 0)^2 plus 1% of d^2 (a pull towards the goal inside)."""
+    return (torch.relu(distances - margin) ** 2 + 0.01 * distances**2).mean(dim=(1, 2))  # [B]
+
+
+def main(
+    task: str = "keep",
+    episodes: tuple[int, ...] = (0,),
+    steps: int = 250,
+    iterations: int = 30,
+    lr: float = 0.05,
+    margin: float = 2.5,
+    policy: str = "",
+    resolution: int = 32,
+    seed: int = 7_777_777,
+    threads: int = 2,
+    out: str = "",
+) -> dict:
+    """Optimise open-loop emitter outputs for some evaluation episodes of a task, from a policy's rollout.
+
+    Args:
+        task: a one-sphere task (keep, keep_wind, move, move_wind, energy).
+        episodes: indices into the task's 100 seeded evaluation episodes.
+        steps: episode length to optimise.
+        iterations: Adam steps.
+        lr: Adam learning rate on the outputs' logits.
+        margin: distance to the goal (domain units) from which straying is penalised.
+        policy: warm-start policy (pretrained name or directory); "" uses the task's.
+        resolution: simulation grid (the evaluation's 32).
+        seed: the evaluation's episode seed.
+        threads: torch CPU threads.
+        out: output JSON; "" -> results/open_loop/<task>.json.
+    """
+    spec = get_task(task)
+    if spec.eval.num_spheres != 1:
+        raise ValueError(f"open-loop optimisation takes one-sphere tasks, '{task}' has {spec.eval.num_spheres}")
+    drawn_all = sample_episodes(
+        spec.eval, 100, torch.Generator().manual_seed(seed), sim.SimConfig(resolution=resolution)
+    )
+    if not episodes or min(episodes) < 0 or max(episodes) >= drawn_all.goals.shape[0]:
+        raise ValueError(f"episodes must be indices in 0..{drawn_all.goals.shape[0] - 1}, got {list(episodes)}")
+    if steps < 1 or iterations < 0 or lr <= 0 or margin < 0:
+        raise ValueError("steps must be >= 1, iterations >= 0, lr > 0 and margin >= 0")
+    torch.set_num_threads(threads)
+    index = torch.tensor(episodes)
+    drawn = Episodes(*(getattr(drawn_all, f)[index] for f in ("positions", "velocities", "goals", "wind")))
+    world = sim.World(sim.SimConfig(resolution=resolution, smoke=False), batch_size=len(episodes), num_spheres=1)
+    net = load_pretrained(policy or spec.policy)
+    _, policy_outputs = rollout(net, world, drawn, steps)  # [B, T, G, G]
+    logits = torch.logit(policy_outputs.clamp(1e-3, 1 - 1e-3)).requires_grad_(True)
+    optimiser = torch.optim.Adam([logits], lr=lr)
+    began, history = time.monotonic(), []
+    for iteration in range(iterations + 1):
+        distances = held_distances(world, drawn, logits)  # [B, T, 1]
+        history.append([round(d, 2) for d in distances.detach().amax(dim=(1, 2)).tolist()])
+        print(f"iteration {iteration:3d}  max distance per episode {history[-1]}", flush=True)
+        if iteration == iterations:
+            break
+        optimiser.zero_grad()
+        straying_loss(distances, margin).sum().backward()
+        torch.nn.utils.clip_grad_norm_([logits], 10.0)  # the rollout's gradient can spike; Adam rescales anyway
+        optimiser.step()
+    result = {
+        "task": task,
+        "policy": policy or spec.policy,
+        "episodes": list(episodes),
+        "goals": drawn.goals[:, 0].tolist(),
+        "steps": steps,
+        "iterations": iterations,
+        "lr": lr,
+        "margin": margin,
+        "resolution": resolution,
+        "wall_seconds": round(time.monotonic() - began, 1),
+        "policy_max_distance": history[0],
+        "optimised_max_distance": history[-1],
+        "held_within_5": [d < metrics.WITHIN for d in history[-1]],
+        "max_distance_by_iteration": history,
+        "optimised_volume": torch.sigmoid(logits.detach()).mean(dim=(1, 2, 3)).tolist(),
+    }
+    path = pathlib.Path(out) if out else RESULTS_DIR / "open_loop" / f"{task}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(result, indent=2) + "\n")
+    return result
+
+
+if __name__ == "__main__":
+    tyro.cli(main)
