@@ -28,6 +28,7 @@ from models.pretrained import load_pretrained, sim_mismatch  # noqa: E402
 from models.tasks import get_task, sample_episodes  # noqa: E402
 
 RESULTS_DIR = pathlib.Path(__file__).resolve().parent.parent / "results"
+EVAL_SEED = 7_777_777  # seeds the evaluation episodes' initial conditions
 
 
 @torch.no_grad()
@@ -124,7 +125,7 @@ def main(
     policy: str = "",
     resolution: int = 32,
     batch_size: int = 25,
-    seed: int = 7_777_777,
+    seed: int = EVAL_SEED,
     device: str = "cpu",
     threads: int = 1,
     out_dir: str = "",

@@ -22,7 +22,7 @@ import tyro
 
 import sim
 from models import metrics
-from models.evaluate import RESULTS_DIR, rollout
+from models.evaluate import EVAL_SEED, RESULTS_DIR, rollout
 from models.pretrained import load_pretrained
 from models.tasks import Episodes, get_task, sample_episodes
 from sim.rollout import advance
@@ -55,7 +55,7 @@ def main(
     margin: float = 2.5,
     policy: str = "",
     resolution: int = 32,
-    seed: int = 7_777_777,
+    seed: int = EVAL_SEED,
     threads: int = 2,
     out: str = "",
 ) -> dict:
