@@ -31,16 +31,21 @@ RESULTS_DIR = pathlib.Path(__file__).resolve().parent.parent / "results"
 EVAL_SEED = 7_777_777  # seeds the evaluation episodes' initial conditions
 
 
-@torch.no_grad()
-def rollout(policy, world: sim.World, episodes, steps: int, progress: bool = False):
-    """Run B episodes for `steps` steps. Returns positions [B, T+1, K, 3] and outputs [B, T, G, G]."""
+def start_state(world: sim.World, episodes) -> sim.SimState:
+    """The world reset to the episodes' initial positions, velocities and wind (in its dtype and device)."""
     dtype, device = world.dtype, world.device
-    goals = episodes.goals.to(device, dtype)
-    state = world.reset(
+    return world.reset(
         positions=episodes.positions.to(device, dtype),
         velocities=episodes.velocities.to(device, dtype),
         wind=episodes.wind.to(device, dtype),
     )
+
+
+@torch.no_grad()
+def rollout(policy, world: sim.World, episodes, steps: int, progress: bool = False):
+    """Run B episodes for `steps` steps. Returns positions [B, T+1, K, 3] and outputs [B, T, G, G]."""
+    goals = episodes.goals.to(world.device, world.dtype)
+    state = start_state(world, episodes)
     h = policy.initial_hidden(world.batch_size)
     positions, outputs = [state.positions], []
     for _ in tqdm(range(steps), disable=not progress, mininterval=5.0, leave=False):
@@ -165,9 +170,7 @@ def main(
     began = time.monotonic()
     positions, outputs = [], []
     for start in tqdm(range(0, episodes, batch_size), disable=not progress, desc=f"eval {task}"):
-        chunk = type(drawn)(
-            *(getattr(drawn, f)[start : start + batch_size] for f in ("positions", "velocities", "goals", "wind"))
-        )
+        chunk = drawn.select(slice(start, start + batch_size))
         world = sim.World(cfg, batch_size=chunk.positions.shape[0], num_spheres=spec.eval.num_spheres, device=device)
         p, u = rollout(net, world, chunk, total, progress=progress)
         positions.append(p)

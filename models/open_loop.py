@@ -22,7 +22,7 @@ import tyro
 
 import sim
 from models import metrics
-from models.evaluate import EVAL_SEED, RESULTS_DIR, rollout
+from models.evaluate import EVAL_SEED, RESULTS_DIR, rollout, start_state
 from models.pretrained import load_pretrained
 from models.tasks import Episodes, get_task, sample_episodes
 from sim.rollout import advance
@@ -30,10 +30,8 @@ from sim.rollout import advance
 
 def held_distances(world: sim.World, episodes: Episodes, logits: torch.Tensor) -> torch.Tensor:
     """Distance to the goal after each step under outputs sigmoid(logits) [B, T, G, G]: [B, T, K]."""
-    dtype = world.dtype
-    state = world.reset(positions=episodes.positions.to(dtype), velocities=episodes.velocities.to(dtype),
-                        wind=episodes.wind.to(dtype))  # fmt: skip
-    goals = episodes.goals.to(dtype)
+    state = start_state(world, episodes)
+    goals = episodes.goals.to(world.device, world.dtype)
     distances = []
     for k in range(logits.shape[1]):
         state = advance(world, state, torch.sigmoid(logits[:, k]), recompute=True)
@@ -85,8 +83,7 @@ def main(
     if steps < 1 or iterations < 0 or lr <= 0 or margin < 0:
         raise ValueError("steps must be >= 1, iterations >= 0, lr > 0 and margin >= 0")
     torch.set_num_threads(threads)
-    index = torch.tensor(episodes)
-    drawn = Episodes(*(getattr(drawn_all, f)[index] for f in ("positions", "velocities", "goals", "wind")))
+    drawn = drawn_all.select(torch.tensor(episodes))
     world = sim.World(sim.SimConfig(resolution=resolution, smoke=False), batch_size=len(episodes), num_spheres=1)
     net = load_pretrained(policy or spec.policy)
     _, policy_outputs = rollout(net, world, drawn, steps)  # [B, T, G, G]

@@ -101,6 +101,10 @@ class Episodes:
     goals: torch.Tensor
     wind: torch.Tensor
 
+    def select(self, index) -> Episodes:
+        """The episodes at `index` (a slice, or a tensor of indices) along the batch axis."""
+        return Episodes(*(getattr(self, field.name)[index] for field in dataclasses.fields(self)))
+
 
 def _uniform(shape, low, high, generator) -> torch.Tensor:
     low, high = torch.as_tensor(low, dtype=torch.float64), torch.as_tensor(high, dtype=torch.float64)
