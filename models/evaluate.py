@@ -25,6 +25,7 @@ from tqdm import tqdm  # noqa: E402
 import sim  # noqa: E402
 from models import metrics  # noqa: E402
 from models.pretrained import load_pretrained, sim_mismatch  # noqa: E402
+from models.symmetry import SymmetrisedPolicy, task_symmetries  # noqa: E402
 from models.tasks import get_task, sample_episodes  # noqa: E402
 
 RESULTS_DIR = pathlib.Path(__file__).resolve().parent.parent / "results"
@@ -135,6 +136,7 @@ def main(
     threads: int = 1,
     out_dir: str = "",
     progress: bool = True,
+    symmetrise: bool = False,
 ) -> dict:
     """Evaluate a policy on a task and write results/<task>/metrics.json and figures.
 
@@ -151,6 +153,7 @@ def main(
         threads: torch CPU threads.
         out_dir: output folder; "" -> results/<task>.
         progress: show progress bars.
+        symmetrise: average the policy over the task's symmetries (models.symmetry).
     """
     spec = get_task(task)
     torch.set_num_threads(threads)
@@ -160,6 +163,8 @@ def main(
             f"policy '{policy or spec.policy}' controls {net.config.num_spheres} sphere(s), task "
             f"'{task}' has {spec.eval.num_spheres}"
         )
+    if symmetrise:
+        net = SymmetrisedPolicy(net, task_symmetries(spec.eval.num_spheres, spec.eval.fixed_goals))
     total = max(steps, long_steps)
     generator = torch.Generator().manual_seed(seed)
     cfg = sim.SimConfig(resolution=resolution, smoke=False)
@@ -181,6 +186,7 @@ def main(
     result = {
         "task": task,
         "policy": policy or spec.policy,
+        "symmetrised_over": len(net.symmetries) if symmetrise else 1,
         "policy_training": {k: v for k, v in getattr(net, "training_info", {}).items() if k != "sim"},
         "resolution": resolution,
         "seed": seed,

@@ -69,3 +69,10 @@ def test_two_objects_and_keep_metrics(policy_dir, tmp_path):
     assert 0 <= sides["on_their_sides"] <= min(sides["on_its_side_by_sphere"]) <= 1
     with pytest.raises(ValueError, match="controls 1 sphere"):
         run(policy_dir, tmp_path / "x", task="two_objects")
+
+
+def test_symmetrised_evaluation_averages_over_the_task_symmetries(policy_dir, tmp_path):
+    plain = run(policy_dir, tmp_path / "plain", long_steps=0)
+    averaged = run(policy_dir, tmp_path / "averaged", long_steps=0, symmetrise=True)
+    assert plain["symmetrised_over"] == 1 and averaged["symmetrised_over"] == 8
+    assert averaged["steps_10"]["emitted_volume_mean"] != plain["steps_10"]["emitted_volume_mean"]

@@ -1,0 +1,114 @@
+"""Test-time symmetrisation: a policy averaged over the symmetries of its task.
+
+The scene is symmetric under the eight rotations and reflections of the square table (the dihedral group D4):
+mirror x, mirror y, swap x and y, and their compositions. A task keeps a symmetry when the transformed goals are
+the task's goals again, possibly with the spheres relabelled: random goals in the square goal box keep all
+eight; two_objects' goals (-10, 50, 20) and (110, 50, 20) keep four (mirroring x swaps the spheres' roles).
+
+A trained policy need not respect these symmetries (two_objects' sphere 1 reaches its side less often than
+sphere 2). `SymmetrisedPolicy` runs one copy of the policy per symmetry on the transformed observations, each
+with its own hidden state, maps each copy's emitter outputs back to the table and averages them: the averaged
+policy is equivariant by construction, at the cost of one policy call per symmetry (the simulator step costs
+far more at 32^3).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+
+import torch
+from torch import nn
+
+
+@dataclasses.dataclass(frozen=True)
+class Symmetry:
+    """One element of D4 and the sphere relabelling it needs: state -> mirror_x(mirror_y(swap_xy(state)))."""
+
+    swap_xy: bool  # exchange the x and y axes (applied first)
+    mirror_x: bool  # x -> domain_size - x
+    mirror_y: bool  # y -> domain_size - y
+    spheres: tuple[int, ...]  # sphere k of the transformed state is sphere spheres[k] of the original
+
+
+def _transform_vectors(v: torch.Tensor, s: Symmetry, domain_size: float, is_position: bool) -> torch.Tensor:
+    """v [B, K, 3] in the table's frame -> the same vectors in the frame of symmetry s."""
+    v = v[:, list(s.spheres)]
+    if s.swap_xy:
+        v = v[..., [1, 0, 2]]
+    sign = torch.ones(3, dtype=v.dtype, device=v.device)
+    shift = torch.zeros(3, dtype=v.dtype, device=v.device)
+    for axis, mirrored in ((0, s.mirror_x), (1, s.mirror_y)):
+        if mirrored:
+            sign[axis] = -1.0
+            shift[axis] = domain_size if is_position else 0.0
+    return v * sign + shift
+
+
+def _outputs_to_table(u: torch.Tensor, s: Symmetry) -> torch.Tensor:
+    """Emitter outputs [B, G, G] (i along x) chosen in the frame of s -> the same emitters on the table."""
+    dims = [d for d, mirrored in ((-2, s.mirror_x), (-1, s.mirror_y)) if mirrored]
+    if dims:
+        u = u.flip(dims)
+    return u.transpose(-1, -2) if s.swap_xy else u
+
+
+def task_symmetries(num_spheres: int, fixed_goals=None, domain_size: float = 100.0) -> list[Symmetry]:
+    """The symmetries of D4 that map a task's goals onto themselves, the identity first.
+
+    fixed_goals: per-sphere goals (K tuples of 3) or None for goals drawn from the symmetric goal box.
+    """
+    found = []
+    for swap_xy, mirror_x, mirror_y in itertools.product((False, True), repeat=3):
+        if fixed_goals is None:
+            found.append(Symmetry(swap_xy, mirror_x, mirror_y, tuple(range(num_spheres))))
+            continue
+        goals = torch.tensor(fixed_goals, dtype=torch.float64)[None]  # [1, K, 3]
+        identity = Symmetry(swap_xy, mirror_x, mirror_y, tuple(range(num_spheres)))
+        moved = _transform_vectors(goals, identity, domain_size, is_position=True)[0]  # [K, 3]
+        for spheres in itertools.permutations(range(num_spheres)):
+            # The policy sees sphere k's goal as fixed_goals[k]: relabel so that moved[spheres] is that again.
+            if torch.allclose(moved[list(spheres)], goals[0]):
+                found.append(Symmetry(swap_xy, mirror_x, mirror_y, spheres))
+                break
+    return found
+
+
+class SymmetrisedPolicy(nn.Module):
+    """policy(positions, velocities, goals, h) -> (outputs, h), averaged over `symmetries`.
+
+    Same call as the wrapped controller; its hidden state stacks one per symmetry: [S * B, M_h, G, G].
+    """
+
+    def __init__(self, policy: nn.Module, symmetries: list[Symmetry]):
+        super().__init__()
+        if not symmetries:
+            raise ValueError("SymmetrisedPolicy needs at least one symmetry")
+        spheres = policy.config.num_spheres
+        for s in symmetries:
+            if sorted(s.spheres) != list(range(spheres)):
+                raise ValueError(f"symmetry {s} does not relabel the policy's {spheres} sphere(s)")
+        self.policy = policy
+        self.symmetries = list(symmetries)
+        self.config = policy.config
+        self.training_info = getattr(policy, "training_info", {})
+
+    def initial_hidden(self, batch_size: int, device=None, dtype=None) -> torch.Tensor:
+        return self.policy.initial_hidden(len(self.symmetries) * batch_size, device=device, dtype=dtype)
+
+    def forward(self, positions, velocities, goals, h):
+        """positions, velocities, goals: [B, K, 3]; h: [S * B, M_h, G, G] -> outputs [B, G, G], h."""
+        size = self.config.scales.domain_size
+        frames = [
+            (
+                _transform_vectors(positions, s, size, is_position=True),
+                _transform_vectors(velocities, s, size, is_position=False),
+                _transform_vectors(goals, s, size, is_position=True),
+            )
+            for s in self.symmetries
+        ]
+        batched = [torch.cat(parts) for parts in zip(*frames)]  # 3 x [S * B, K, 3]
+        outputs, h = self.policy(*batched, h)  # [S * B, G, G]
+        per_symmetry = outputs.chunk(len(self.symmetries))
+        back = [_outputs_to_table(u, s) for u, s in zip(per_symmetry, self.symmetries)]
+        return torch.stack(back).mean(dim=0), h
