@@ -163,6 +163,8 @@ def main(
             f"policy '{policy or spec.policy}' controls {net.config.num_spheres} sphere(s), task "
             f"'{task}' has {spec.eval.num_spheres}"
         )
+    if symmetrise and isinstance(net, SymmetrisedPolicy):
+        raise ValueError(f"policy '{policy or spec.policy}' is averaged over its symmetries already")
     if symmetrise:
         net = SymmetrisedPolicy(net, task_symmetries(spec.eval.num_spheres, spec.eval.fixed_goals))
     total = max(steps, long_steps)
@@ -186,7 +188,7 @@ def main(
     result = {
         "task": task,
         "policy": policy or spec.policy,
-        "symmetrised_over": len(net.symmetries) if symmetrise else 1,
+        "symmetrised_over": len(net.symmetries) if isinstance(net, SymmetrisedPolicy) else 1,
         "policy_training": {k: v for k, v in getattr(net, "training_info", {}).items() if k != "sim"},
         "resolution": resolution,
         "seed": seed,

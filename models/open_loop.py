@@ -1,6 +1,6 @@
 """Open-loop emitter sequences optimised through the simulator: what any controller could do on an episode.
 
-    fluid-streams open-loop --task keep --episodes 95 93 36 49 --steps 250
+    fluid-streams open-loop --task keep --policy keep_e20 --episodes 95 93 36 49 --steps 250
 
 Draws the seeded evaluation episodes of `fluid-streams eval` (same seed, same order), picks some by index, rolls
 the task's policy out on them for a warm start, then optimises each episode's T x 64 emitter outputs directly:

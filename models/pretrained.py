@@ -1,8 +1,9 @@
 """Saving and loading policies: models/pretrained/<name>/{model.safetensors, config.json}.
 
-The weights are safetensors (no code runs on load); config.json holds the ControllerConfig under "controller"
-and free-form facts about the training run under "training". Anything wrong with either file is a ValueError
-that names the file and says what is wrong.
+The weights are safetensors (no code runs on load); config.json holds the ControllerConfig under "controller",
+free-form facts about the training run under "training" and, for a policy averaged over its task's symmetries
+(models.symmetry), those symmetries under "symmetries". Anything wrong with either file is a ValueError that
+names the file and says what is wrong.
 """
 
 from __future__ import annotations
@@ -16,14 +17,21 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from models.controller import ControllerConfig, RecurrentConvController
+from models.symmetry import SymmetrisedPolicy, Symmetry
 
 PRETRAINED_DIR = pathlib.Path(__file__).resolve().parent / "pretrained"
 WEIGHTS_FILE = "model.safetensors"
 CONFIG_FILE = "config.json"
 
 
-def save_policy(policy: RecurrentConvController, directory: str | pathlib.Path, training: dict | None = None):
+def save_policy(
+    policy: RecurrentConvController | SymmetrisedPolicy, directory: str | pathlib.Path, training: dict | None = None
+):
     """Write the policy's weights and config into `directory` (created if missing), atomically per file."""
+    symmetries = None
+    if isinstance(policy, SymmetrisedPolicy):
+        symmetries = [dataclasses.asdict(s) for s in policy.symmetries]
+        policy = policy.policy
     directory = pathlib.Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     tensors = {k: v.detach().to("cpu", torch.float32).contiguous() for k, v in policy.state_dict().items()}
@@ -31,12 +39,14 @@ def save_policy(policy: RecurrentConvController, directory: str | pathlib.Path, 
     save_file(tensors, str(tmp))
     tmp.replace(directory / WEIGHTS_FILE)
     config = {"controller": policy.config.to_dict(), "training": training or {}}
+    if symmetries is not None:
+        config["symmetries"] = symmetries
     tmp = directory / (CONFIG_FILE + ".tmp")
     tmp.write_text(json.dumps(config, indent=2) + "\n")
     tmp.replace(directory / CONFIG_FILE)
 
 
-def load_policy(directory: str | pathlib.Path, device="cpu") -> RecurrentConvController:
+def load_policy(directory: str | pathlib.Path, device="cpu") -> RecurrentConvController | SymmetrisedPolicy:
     """Load a policy saved by save_policy, in eval mode. Raises ValueError naming the bad file."""
     directory = pathlib.Path(directory)
     config_path, weights_path = directory / CONFIG_FILE, directory / WEIGHTS_FILE
@@ -50,6 +60,10 @@ def load_policy(directory: str | pathlib.Path, device="cpu") -> RecurrentConvCon
         raise ValueError(f"{config_path} is not valid JSON: {err}") from err
     except (KeyError, TypeError, ValueError) as err:
         raise ValueError(f"{config_path} does not hold a valid controller config: {err!r}") from err
+    try:
+        symmetries = [Symmetry(**{**s, "spheres": tuple(s["spheres"])}) for s in data.get("symmetries", [])]
+    except (KeyError, TypeError) as err:
+        raise ValueError(f"{config_path}: 'symmetries' must be a list of symmetries: {err!r}") from err
     try:
         tensors = load_file(str(weights_path))
     except (SafetensorError, OSError, ValueError) as err:
@@ -74,7 +88,13 @@ def load_policy(directory: str | pathlib.Path, device="cpu") -> RecurrentConvCon
             raise ValueError(f"{weights_path}: tensor '{key}' contains NaN or infinite values")
     policy.load_state_dict(tensors)
     policy.training_info = data.get("training", {})  # how it was trained, incl. the SimConfig ("sim")
-    return policy.to(device).eval()
+    policy = policy.to(device).eval()
+    if "symmetries" in data:
+        try:
+            return SymmetrisedPolicy(policy, symmetries)
+        except ValueError as err:
+            raise ValueError(f"{config_path}: {err}") from err
+    return policy
 
 
 # Fields that may differ between the simulator a policy was trained in and one it drives.
@@ -104,7 +124,7 @@ def available() -> list[str]:
     return sorted(p.name for p in PRETRAINED_DIR.iterdir() if (p / WEIGHTS_FILE).is_file())
 
 
-def load_pretrained(name: str, device="cpu") -> RecurrentConvController:
+def load_pretrained(name: str, device="cpu") -> RecurrentConvController | SymmetrisedPolicy:
     """A shipped policy by name ("keep", "move", "two_objects", "energy"), or a policy directory by path."""
     if name in available():
         return load_policy(PRETRAINED_DIR / name, device=device)

@@ -10,6 +10,8 @@ sphere 2). `SymmetrisedPolicy` runs one copy of the policy per symmetry on the t
 with its own hidden state, maps each copy's emitter outputs back to the table and averages them: the averaged
 policy is equivariant by construction, at the cost of one policy call per symmetry (the simulator step costs
 far more at 32^3).
+
+    fluid-streams symmetrise --policy keep_e20 --task keep --export keep_e20_sym   # a new pretrained policy
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import dataclasses
 import itertools
 
 import torch
+import tyro
 from torch import nn
 
 
@@ -112,3 +115,31 @@ class SymmetrisedPolicy(nn.Module):
         per_symmetry = outputs.chunk(len(self.symmetries))
         back = [_outputs_to_table(u, s) for u, s in zip(per_symmetry, self.symmetries)]
         return torch.stack(back).mean(dim=0), h
+
+
+def main(policy: str, task: str, export: str) -> None:
+    """Save `policy` averaged over `task`'s symmetries as models/pretrained/<export>/ (the same weights).
+
+    Args:
+        policy: pretrained policy name or directory.
+        task: the task whose goals decide the symmetries (keep, move, two_objects, ...).
+        export: name of the new pretrained policy.
+    """
+    from models import pretrained  # here, not at the top: models.pretrained imports this module
+    from models.tasks import get_task
+
+    scenario = get_task(task).eval
+    net = pretrained.load_pretrained(policy)
+    if isinstance(net, SymmetrisedPolicy):
+        raise ValueError(f"policy '{policy}' is averaged over its symmetries already")
+    symmetries = task_symmetries(scenario.num_spheres, scenario.fixed_goals, net.config.scales.domain_size)
+    target = pretrained.PRETRAINED_DIR / export
+    if target.exists():
+        raise ValueError(f"{target} exists already; choose another --export name")
+    training = {**net.training_info, "symmetrised_from": policy, "symmetrised_for": task}
+    pretrained.save_policy(SymmetrisedPolicy(net, symmetries), target, training)
+    print(f"saved {export}: {policy} averaged over {len(symmetries)} symmetries of {task}")
+
+
+if __name__ == "__main__":
+    tyro.cli(main)

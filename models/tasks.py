@@ -8,8 +8,9 @@ move and move_wind are served by one policy ("move"), trained on the union of th
 "energy", energy_2000 (the first move policy fine-tuned with beta 0.02) fine-tuned further with beta 0.05
 ("energy_b05"), then with beta 0.1 ("energy_b10"), 0.2 ("energy_b20") and 0.5 ("energy_b50"); keep and keep_wind by
 "keep", a specialist fine-tuned from energy_b20 on keep episodes only, half of their goals in the upper half of the
-height range ("keep_e20"), which holds a sphere better than move, the earlier specialists and energy_b20, with wind
-and without (README, Results); two_objects has its own.
+height range ("keep_e20"), averaged over the table's eight symmetries (models.symmetry: "keep_e20_sym"), which
+holds a sphere better than move, the earlier specialists and energy_b20 (README, Results); two_objects by its own
+policy averaged over that task's four symmetries ("two_objects_sym").
 """
 
 from __future__ import annotations

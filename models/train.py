@@ -38,6 +38,7 @@ import sim
 from models import pretrained
 from models.controller import ControllerConfig, RecurrentConvController
 from models.pretrained import sim_mismatch
+from models.symmetry import SymmetrisedPolicy
 from models.tasks import Scenario, get_task, sample_episodes
 
 
@@ -285,6 +286,8 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
     init_from = spec.init_from if cfg.init_from == "task" else cfg.init_from
     if init_from and checkpoint is None:
         source = pretrained.load_pretrained(init_from)
+        if isinstance(source, SymmetrisedPolicy):  # fine-tune the weights its averaged copies share
+            source = source.policy
         if _with_observation_gains(source.config, cfg.controller) != cfg.controller:
             raise ValueError(
                 f"--init-from {init_from}: its controller config {source.config} differs from "

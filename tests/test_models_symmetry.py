@@ -1,10 +1,13 @@
 """Test-time symmetrisation: the task's symmetries, equivariance of the averaged policy, the output mapping."""
 
+import json
+
 import pytest
 import torch
 from torch import nn
 
 import sim
+from models import pretrained, symmetry
 from models.controller import ControllerConfig, RecurrentConvController
 from models.features import FeatureScales, footprint_mask
 from models.symmetry import SymmetrisedPolicy, Symmetry, _outputs_to_table, _transform_vectors, task_symmetries
@@ -124,3 +127,38 @@ def test_a_transformed_episode_under_the_symmetrised_policy_is_the_transformed_o
     assert (state.positions[0] - start[0]).norm() > 1.0  # the sphere moved
     transformed = _transform_vectors(state.positions[:1], symmetry, 100.0, True)
     torch.testing.assert_close(state.positions[1:], transformed, atol=tolerance, rtol=0)
+
+
+def test_a_symmetrised_policy_saves_loads_and_exports_as_a_pretrained_one(tmp_path, monkeypatch):
+    torch.manual_seed(0)
+    controller = RecurrentConvController(ControllerConfig(num_spheres=2)).eval()
+    symmetrised = SymmetrisedPolicy(controller, task_symmetries(2, TWO_GOALS))
+    pretrained.save_policy(symmetrised, tmp_path / "p", {"task": "two_objects"})
+    loaded = pretrained.load_pretrained(str(tmp_path / "p"))
+    assert isinstance(loaded, SymmetrisedPolicy) and loaded.symmetries == symmetrised.symmetries
+    positions, velocities, goals = (t.float() for t in _states(3, 2))
+    with torch.no_grad():
+        expected, _ = symmetrised(positions, velocities, goals, symmetrised.initial_hidden(3))
+        got, _ = loaded(positions, velocities, goals, loaded.initial_hidden(3))
+    torch.testing.assert_close(got, expected)
+
+    config_path = tmp_path / "p" / pretrained.CONFIG_FILE
+    config = json.loads(config_path.read_text())
+    config["symmetries"][1]["spheres"] = [0]  # relabels one sphere of two
+    config_path.write_text(json.dumps(config))
+    with pytest.raises(ValueError, match="config.json.*relabel"):
+        pretrained.load_pretrained(str(tmp_path / "p"))
+    config["symmetries"] = [{"swap_xy": True}]
+    config_path.write_text(json.dumps(config))
+    with pytest.raises(ValueError, match="config.json.*'symmetries'"):
+        pretrained.load_pretrained(str(tmp_path / "p"))
+
+    monkeypatch.setattr(pretrained, "PRETRAINED_DIR", tmp_path)
+    pretrained.save_policy(RecurrentConvController(ControllerConfig()), tmp_path / "plain")
+    symmetry.main(policy="plain", task="keep", export="plain_sym")
+    exported = pretrained.load_pretrained("plain_sym")
+    assert len(exported.symmetries) == 8 and exported.training_info["symmetrised_from"] == "plain"
+    with pytest.raises(ValueError, match="exists already"):
+        symmetry.main(policy="plain", task="keep", export="plain_sym")
+    with pytest.raises(ValueError, match="already"):
+        symmetry.main(policy="plain_sym", task="keep", export="twice")
