@@ -163,10 +163,11 @@ def main(
             f"policy '{policy or spec.policy}' controls {net.config.num_spheres} sphere(s), task "
             f"'{task}' has {spec.eval.num_spheres}"
         )
-    if symmetrise and isinstance(net, SymmetrisedPolicy):
-        raise ValueError(f"policy '{policy or spec.policy}' is averaged over its symmetries already")
     if symmetrise:
-        net = SymmetrisedPolicy(net, task_symmetries(spec.eval.num_spheres, spec.eval.fixed_goals))
+        if isinstance(net, SymmetrisedPolicy):
+            raise ValueError(f"policy '{policy or spec.policy}' is averaged over its symmetries already")
+        symmetries = task_symmetries(spec.eval.num_spheres, spec.eval.fixed_goals, net.config.scales.domain_size)
+        net = SymmetrisedPolicy(net, symmetries)
     total = max(steps, long_steps)
     generator = torch.Generator().manual_seed(seed)
     cfg = sim.SimConfig(resolution=resolution, smoke=False)

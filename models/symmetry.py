@@ -63,16 +63,16 @@ def task_symmetries(num_spheres: int, fixed_goals=None, domain_size: float = 100
     """
     found = []
     for swap_xy, mirror_x, mirror_y in itertools.product((False, True), repeat=3):
+        unlabelled = Symmetry(swap_xy, mirror_x, mirror_y, tuple(range(num_spheres)))
         if fixed_goals is None:
-            found.append(Symmetry(swap_xy, mirror_x, mirror_y, tuple(range(num_spheres))))
+            found.append(unlabelled)
             continue
         goals = torch.tensor(fixed_goals, dtype=torch.float64)[None]  # [1, K, 3]
-        identity = Symmetry(swap_xy, mirror_x, mirror_y, tuple(range(num_spheres)))
-        moved = _transform_vectors(goals, identity, domain_size, is_position=True)[0]  # [K, 3]
+        moved = _transform_vectors(goals, unlabelled, domain_size, is_position=True)[0]  # [K, 3]
         for spheres in itertools.permutations(range(num_spheres)):
             # The policy sees sphere k's goal as fixed_goals[k]: relabel so that moved[spheres] is that again.
             if torch.allclose(moved[list(spheres)], goals[0]):
-                found.append(Symmetry(swap_xy, mirror_x, mirror_y, spheres))
+                found.append(dataclasses.replace(unlabelled, spheres=spheres))
                 break
     return found
 

@@ -103,8 +103,7 @@ def test_a_relabelling_of_the_wrong_sphere_count_is_rejected():
     "symmetry, tolerance",
     [
         (Symmetry(swap_xy=False, mirror_x=True, mirror_y=True, spheres=(0,)), 1e-8),  # rotation by 180 degrees
-        # The split advection (x, then y, then z) breaks the exchange of x and y, slightly: 2.5e-4 units in 30
-        # steps at 8^3, against 1e-14 for the mirrors.
+        # The split advection (x, then y, then z) breaks the exchange of x and y slightly; the mirrors it keeps.
         (Symmetry(swap_xy=True, mirror_x=True, mirror_y=False, spheres=(0,)), 1e-3),  # rotation by 90 degrees
     ],
 )
