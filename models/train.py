@@ -15,6 +15,8 @@ rock a held sphere back and forth from step to step (README, Results), which the
 `--excursion` adds (epsilon / N) * sum_k max(|x_k - g| - r, 0)^2 per sphere, r = `--excursion-radius` (not in
 the paper; 0 by default): the keep target counts an episode as failed at its first step beyond 5 units, however
 brief, and the squared distance alone weighs such an excursion little against a near miss held throughout.
+`--symmetrise` trains the policy averaged over the task's symmetries (models.symmetry), the form the shipped
+policies take, so the loss sees the controller that is evaluated.
 Every iteration's randomness (episodes, length, dropout) is seeded by (seed, rank, iteration), so a resumed
 run replays exactly what an uninterrupted one would have done. The policy sees only sphere state, so most
 iterations can run on a coarse grid and the last `final_iterations` on the paper's 32^3 (curriculum).
@@ -38,7 +40,7 @@ import sim
 from models import pretrained
 from models.controller import ControllerConfig, RecurrentConvController
 from models.pretrained import sim_mismatch
-from models.symmetry import SymmetrisedPolicy
+from models.symmetry import SymmetrisedPolicy, task_symmetries
 from models.tasks import Scenario, get_task, sample_episodes
 
 
@@ -63,6 +65,7 @@ class TrainConfig:
     excursion_radius: float = 3.0  # distance from the goal, units, beyond which the excursion term counts
     episodes: str = "train"  # "train": the task's training mix of starts and winds; "eval": its evaluated
     high_goal_share: float | None = None  # share of episodes with goal z in the upper half; None: the task's (0)
+    symmetrise: bool = False  # train the policy averaged over the task's symmetries (models.symmetry), as shipped
     seed: int = 0  # seeds the initial weights and every iteration's episodes
     device: str = "auto"  # "auto" (cuda if available), "cpu", "cuda", "cuda:N"
     threads: int = 1  # torch CPU threads per process (1 measured fastest on the 2-core machine)
@@ -303,10 +306,15 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
         start = int(checkpoint["iteration"])
     if cfg.stop_at is not None and cfg.stop_at <= start:
         raise ValueError(f"stop_at {cfg.stop_at} is not after iteration {start}, where this run stands")
-    model = policy
+    # The loss sees the averaged outputs; the gradient reaches the one set of weights its copies share.
+    shipped = policy
+    if cfg.symmetrise:
+        size = cfg.controller.scales.domain_size
+        shipped = SymmetrisedPolicy(policy, task_symmetries(scenario.num_spheres, scenario.fixed_goals, size))
+    model = shipped
     if world_size > 1:
         model = torch.nn.parallel.DistributedDataParallel(
-            policy, device_ids=[device] if device.type == "cuda" else None
+            model, device_ids=[device] if device.type == "cuda" else None
         )
 
     worlds: dict[int, sim.World] = {}
@@ -372,7 +380,7 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
                 _save_checkpoint(checkpoint_path, policy, optimizer, iteration + 1, cfg, task, sim_cfg)
                 if cfg.export:
                     pretrained.save_policy(
-                        policy,
+                        shipped,
                         pretrained.PRETRAINED_DIR / cfg.export,
                         {
                             "task": task,
@@ -389,6 +397,7 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
                             "high_goal_share": scenario.high_goal_share,
                             "backprop_steps": cfg.backprop_steps,
                             "seed": cfg.seed,
+                            "symmetrised_in_training": cfg.symmetrise,
                             "sim": dataclasses.asdict(sim_cfg),
                         },
                     )

@@ -13,6 +13,7 @@ import sim
 from models import pretrained, train
 from models.controller import ControllerConfig, RecurrentConvController
 from models.features import FeatureScales
+from models.symmetry import SymmetrisedPolicy, task_symmetries
 from models.tasks import get_task, sample_episodes
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
@@ -138,6 +139,32 @@ def test_high_goal_share_overrides_the_task_mix(tmp_path, monkeypatch):
     train.main("keep", train.TrainConfig(iterations=2, run_dir=str(tmp_path), high_goal_share=1.0, **TINY))
     heights = torch.cat(drawn)
     assert len(drawn) == 2 and (heights >= 32.5).all()  # every goal in the upper half of [15, 50]
+
+
+def test_symmetrise_trains_and_exports_the_policy_averaged_over_the_task_symmetries(tmp_path, monkeypatch):
+    monkeypatch.setattr(pretrained, "PRETRAINED_DIR", tmp_path / "pretrained")
+    config = train.TrainConfig(iterations=1, symmetrise=True, export="averaged", run_dir=str(tmp_path), **TINY)
+    train.main("two_objects", config)
+    exported = pretrained.load_policy(tmp_path / "pretrained" / "averaged")
+    scenario = get_task("two_objects").train
+    assert isinstance(exported, SymmetrisedPolicy)
+    assert exported.symmetries == task_symmetries(2, scenario.fixed_goals)
+    assert exported.training_info["symmetrised_in_training"] is True
+
+    # The logged loss is that of the averaged controller from the same initial weights and seeds.
+    torch.manual_seed(config.seed)
+    policy = RecurrentConvController(ControllerConfig(num_spheres=2)).train()
+    averaged = SymmetrisedPolicy(policy, task_symmetries(2, scenario.fixed_goals))
+    world = sim.World(sim.SimConfig(resolution=8, smoke=False), batch_size=2, num_spheres=2)
+    generator = torch.Generator()
+    losses = []
+    for candidate in (averaged, policy):
+        train._seed_iteration(config.seed, 0, 0, generator)
+        loss, *_ = train._episode_loss(candidate, world, scenario, config, 0.001, generator, "cpu")
+        losses.append(loss.item())
+    logged = read_log(tmp_path)[0]["loss"]
+    assert logged == pytest.approx(losses[0], rel=1e-5)
+    assert losses[1] != pytest.approx(losses[0], rel=1e-4)  # the plain controller's would differ
 
 
 def test_init_from_carries_the_weights_over_a_changed_observation_gain(tmp_path):
