@@ -18,6 +18,8 @@ from app.record import record_episode
 from app.world_runner import WorldRunner
 
 ARTIFACTS = pathlib.Path(__file__).resolve().parent.parent / "test-artifacts"
+# A screenshot of the 3D viewer waits for a new frame of software WebGL, which a busy machine renders slowly.
+SCREENSHOT_MS = 120_000
 
 
 def untrained(name: str) -> models.RecurrentConvController:
@@ -84,13 +86,17 @@ def test_landing_page_and_viewer_render(playground):
             canvas = page.evaluate_handle(largest).as_element()
             deadline = time.monotonic() + 45.0
             while True:  # software WebGL on 2 shared cores: give the first frames time
-                canvas.screenshot(path=str(ARTIFACTS / "browser-canvas.png"))
+                # A clip of the page, not canvas.screenshot(): that one waits for the element to be "stable"
+                # over two animation frames, which software WebGL on a loaded machine may not deliver in 30 s.
+                page.screenshot(
+                    path=str(ARTIFACTS / "browser-canvas.png"), clip=canvas.bounding_box(), timeout=SCREENSHOT_MS
+                )
                 pixels = np.asarray(Image.open(ARTIFACTS / "browser-canvas.png").convert("RGB")).reshape(-1, 3)
                 colours = len(np.unique(pixels // 8, axis=0))
                 if colours > 40 or time.monotonic() > deadline:
                     break
                 time.sleep(1.0)
-            page.screenshot(path=str(ARTIFACTS / "browser-viewer.png"))
+            page.screenshot(path=str(ARTIFACTS / "browser-viewer.png"), timeout=SCREENSHOT_MS)
         finally:
             browser.close()
     assert colours > 40, f"the 3D canvas looks blank ({colours} distinct colours); see test-artifacts/"
