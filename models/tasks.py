@@ -4,13 +4,11 @@ Goals lie where a user can drag one in the playground: x, y in [15, 85], z in [1
 table (resting, z = radius), at the goal, or in the air, at rest or moving. The wind is constant through an
 episode, unobserved, of random horizontal direction and magnitude up to a fraction of the max emitter speed.
 
-move and move_wind are served by one policy ("move"), trained on the union of the keep and move scenarios; energy by
-"energy", energy_2000 (the first move policy fine-tuned with beta 0.02) fine-tuned further with beta 0.05
-("energy_b05"), then with beta 0.1 ("energy_b10"), 0.2 ("energy_b20") and 0.5 ("energy_b50"); keep and keep_wind by
-"keep", a specialist fine-tuned from energy_b20 on keep episodes only, half of their goals in the upper half of the
-height range ("keep_e20"), averaged over the table's eight symmetries (models.symmetry: "keep_e20_sym"), which
-holds a sphere better than move, the earlier specialists and energy_b20 (README, Results); two_objects by its own
-policy averaged over that task's four symmetries ("two_objects_sym").
+move and move_wind are served by one policy ("move"), trained on the union of the keep and move scenarios (GENERAL);
+keep and keep_wind by "keep", a specialist trained on keep episodes only (KEEP); energy by "energy", fine-tuned
+from a move policy with a growing beta; two_objects by its own policy. Each shipped policy is averaged over its
+task's symmetries (models.symmetry); the README's Training section gives every one's lineage and commands, its
+Results section why each was chosen.
 """
 
 from __future__ import annotations
