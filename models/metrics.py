@@ -85,6 +85,30 @@ def path_excess_percent(positions: torch.Tensor, min_straight: float = 1.0) -> t
     return torch.where(straight >= min_straight, excess, torch.full_like(excess, math.nan))
 
 
+def path_split_at_arrival(
+    positions: torch.Tensor, goals: torch.Tensor, radius: float = WITHIN, min_straight: float = 1.0
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Where the path excess comes from: the way to the goal, or the motion after reaching it.
+
+    Returns (approach_excess, after_arrival_length), each [B, K]: the path excess in % of the path from the start
+    to the first step within `radius` of the goal, measured against the straight line to that point (NaN where
+    that line is shorter than `min_straight`), and the path length travelled from that step to the end, in
+    domain units. Both are NaN for a sphere that never comes within `radius`.
+    """
+    steps = (positions[:, 1:] - positions[:, :-1]).norm(dim=-1)  # [B, T, K]
+    near = distances(positions, goals) < radius  # [B, T+1, K]
+    arrived = near.any(dim=1)  # [B, K]
+    arrival = near.double().argmax(dim=1)  # [B, K]: the first step within radius (0 if never)
+    before = torch.arange(steps.shape[1], device=steps.device)[None, :, None] < arrival[:, None]  # [B, T, K]
+    approach = (steps * before).sum(dim=1)
+    after = (steps * ~before).sum(dim=1)
+    index = arrival[:, None, :, None].expand(-1, 1, -1, 3)  # [B, 1, K, 3]
+    straight = (positions.gather(1, index)[:, 0] - positions[:, 0]).norm(dim=-1)  # [B, K]
+    excess = 100.0 * (approach / straight.clamp_min(1e-12) - 1.0)
+    nan = torch.full_like(excess, math.nan)
+    return torch.where(arrived & (straight >= min_straight), excess, nan), torch.where(arrived, after, nan)
+
+
 def emitted_volume(outputs: torch.Tensor) -> torch.Tensor:
     """[B]: mean emitter output over the episode and the 64 emitters (1 = every emitter full on)."""
     return outputs.flatten(1).mean(dim=1)
@@ -230,6 +254,9 @@ def summarise(positions: torch.Tensor, goals: torch.Tensor, outputs: torch.Tenso
             summary["first_exits"] = first_exits(positions, goals)
     else:
         summary["path_excess_percent"] = _stats(path_excess_percent(positions).flatten())
+        approach_excess, after_arrival = path_split_at_arrival(positions, goals)
+        summary["approach_excess_percent"] = _stats(approach_excess.flatten())
+        summary["path_after_arrival"] = _stats(after_arrival.flatten())
     if task_kind == "two_objects":
         summary["on_their_sides"] = on_their_sides(positions).double().mean().item()
         summary["on_its_side_by_sphere"] = on_its_side(positions).double().mean(dim=0).tolist()

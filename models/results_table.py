@@ -102,6 +102,8 @@ def table(results_dir: pathlib.Path = RESULTS_DIR, steps: int = 600, long_steps:
         iterations = training.get("iterations", "?")
         if training.get("init_from"):
             iterations = f"{iterations} after {training['init_from']}"
+        if training.get("averaged_from"):
+            iterations = "weight average of " + ", ".join(training["averaged_from"])
         if result.get("symmetrised_over", 1) > 1:
             iterations = f"{iterations}; averaged over {result['symmetrised_over']} symmetries"
         cells = [describe(s) if s else "-" for s in (short, long)]

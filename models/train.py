@@ -15,6 +15,10 @@ rock a held sphere back and forth from step to step (README, Results), which the
 `--excursion` adds (epsilon / N) * sum_k max(|x_k - g| - r, 0)^2 per sphere, r = `--excursion-radius` (not in
 the paper; 0 by default): the keep target counts an episode as failed at its first step beyond 5 units, however
 brief, and the squared distance alone weighs such an excursion little against a near miss held throughout.
+`--stillness` adds (sigma / N) * sum_k max(1 - |x_k - g| / R, 0) * |v_k|^2 per sphere, R = `--stillness-radius`
+(not in the paper; 0 by default): near its goal a sphere should stop, and the slow wandering of an arrived
+sphere, not its way there, makes most of the shipped move's path excess (README, Results); the weight fades
+to 0 at R so that the way to the goal is not slowed.
 `--symmetrise` trains the policy averaged over the task's symmetries (models.symmetry), the form the shipped
 policies take, so the loss sees the controller that is evaluated.
 Every iteration's randomness (episodes, length, dropout) is seeded by (seed, rank, iteration), so a resumed
@@ -63,6 +67,8 @@ class TrainConfig:
     smoothness: float = 0.0  # weight gamma of sum_k |u_k - u_{k-1}|^2, the emitters' step-to-step change
     excursion: float = 0.0  # weight epsilon of (1/N) sum_k max(|x_k - g| - excursion_radius, 0)^2
     excursion_radius: float = 3.0  # distance from the goal, units, beyond which the excursion term counts
+    stillness: float = 0.0  # weight sigma of (1/N) sum_k max(1 - |x_k - g| / stillness_radius, 0) |v_k|^2
+    stillness_radius: float = 10.0  # distance from the goal, units, within which the stillness term counts
     episodes: str = "train"  # "train": the task's training mix of starts and winds; "eval": its evaluated
     high_goal_share: float | None = None  # share of episodes with goal z in the upper half; None: the task's (0)
     symmetrise: bool = False  # train the policy averaged over the task's symmetries (models.symmetry), as shipped
@@ -109,6 +115,7 @@ def _episode_loss(policy, world: sim.World, scenario: Scenario, cfg: TrainConfig
     change = torch.zeros_like(path)  # sum_k |u_k - u_{k-1}|^2, [B]
     change_mean = torch.zeros_like(path)  # sum_k mean(|u_k - u_{k-1}|), [B]
     excursion = torch.zeros_like(path)  # sum_k max(|x_k - g| - r, 0)^2, [B]
+    motion = torch.zeros_like(path)  # sum_k max(1 - |x_k - g| / R, 0) |v_k|^2, [B]
     changes = 0  # terms in those sums: one fewer than the window's steps without a warm-up
     for _ in range(window):
         outputs, h = policy(state.positions, state.velocities, goals, h)  # [B, G, G]
@@ -118,6 +125,9 @@ def _episode_loss(policy, world: sim.World, scenario: Scenario, cfg: TrainConfig
         if cfg.excursion > 0:  # the clamp keeps the norm's gradient finite at the goal itself
             beyond = torch.relu(squared.clamp_min(1e-12).sqrt() - cfg.excursion_radius)
             excursion = excursion + (beyond**2).sum(dim=1)
+        if cfg.stillness > 0:
+            nearness = torch.relu(1.0 - squared.clamp_min(1e-12).sqrt() / cfg.stillness_radius)  # [B, K]
+            motion = motion + (nearness * (state.velocities**2).sum(dim=-1)).sum(dim=1)
         energy = energy + (outputs**2).sum(dim=(1, 2))
         volume = volume + outputs.detach().mean(dim=(1, 2))
         if previous is not None:
@@ -127,7 +137,8 @@ def _episode_loss(policy, world: sim.World, scenario: Scenario, cfg: TrainConfig
             changes += 1
         previous = outputs
     final = ((state.positions - goals) ** 2).sum(dim=(1, 2))  # [B]
-    loss = (final + (path + cfg.excursion * excursion) / window + beta * energy + cfg.smoothness * change).mean()
+    shaping = cfg.excursion * excursion + cfg.stillness * motion
+    loss = (final + (path + shaping) / window + beta * energy + cfg.smoothness * change).mean()
     return loss, (state.positions - goals).detach().norm(dim=-1), volume / window, change_mean / max(changes, 1)
 
 
@@ -272,6 +283,10 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
         raise ValueError(f"smoothness must be >= 0, got {cfg.smoothness}")
     if not (cfg.excursion >= 0 and cfg.excursion_radius >= 0):
         raise ValueError(f"excursion and excursion_radius must be >= 0, got {cfg.excursion}, {cfg.excursion_radius}")
+    if not (cfg.stillness >= 0 and cfg.stillness_radius > 0):
+        raise ValueError(
+            f"need stillness >= 0 and stillness_radius > 0, got {cfg.stillness}, {cfg.stillness_radius}"
+        )
     if cfg.episodes not in ("train", "eval"):
         raise ValueError(f"episodes must be 'train' or 'eval', got '{cfg.episodes}'")
     scenario = spec.train if cfg.episodes == "train" else spec.eval
@@ -390,6 +405,7 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
                             "beta": beta,
                             "smoothness": cfg.smoothness,
                             "excursion": [cfg.excursion, cfg.excursion_radius],
+                            "stillness": [cfg.stillness, cfg.stillness_radius],
                             "lr": cfg.lr,
                             "lr_final": cfg.lr_final,
                             "init_from": init_from,

@@ -23,6 +23,21 @@ def test_path_excess_is_undefined_without_displacement():
     assert math.isnan(metrics.path_excess_percent(loop).item())
 
 
+def test_path_excess_splits_into_the_approach_and_the_motion_after_arrival():
+    goal = torch.tensor([[[10.0, 0.0, 10.0]]], dtype=torch.float64)
+    # Straight in to 4 units from the goal (arrival at step 2), then 1 unit out and back again: 2 more units.
+    traj = path([0, 0, 10], [3, 0, 10], [6, 0, 10], [6, 1, 10], [6, 0, 10])
+    approach_excess, after_arrival = metrics.path_split_at_arrival(traj, goal)
+    assert approach_excess.item() == pytest.approx(0.0) and after_arrival.item() == pytest.approx(2.0)
+    detour = path([0, 0, 10], [0, 4, 10], [3, 4, 10], [6, 0, 10])  # 4 + 3 + 5 = 12 against a straight 6
+    assert metrics.path_split_at_arrival(detour, goal)[0].item() == pytest.approx(100.0)
+    never = path([0, 0, 10], [1, 0, 10])
+    assert all(math.isnan(v.item()) for v in metrics.path_split_at_arrival(never, goal))
+    started_there = path([9, 0, 10], [10, 0, 10])  # within 5 from the start: no approach to measure
+    approach_excess, after_arrival = metrics.path_split_at_arrival(started_there, goal)
+    assert math.isnan(approach_excess.item()) and after_arrival.item() == pytest.approx(1.0)
+
+
 def test_final_and_max_distance():
     goal = torch.tensor([[[3.0, 4.0, 10.0]]], dtype=torch.float64)
     traj = path([0, 0, 10], [3, 4, 22], [3, 4, 13])
@@ -57,6 +72,8 @@ def test_summaries():
     positions[:, 0, 0, 0] -= 30.0  # both now start 30 units away in x
     move = metrics.summarise(positions, goals, outputs, "move")
     assert move["path_excess_percent"]["median"] == pytest.approx(100 * (42 / 30 - 1) / 2)
+    assert move["approach_excess_percent"]["median"] == 0.0  # both go straight in; episode 2 strays after
+    assert move["path_after_arrival"]["mean"] == pytest.approx(12.0 / 2)
     assert move["final_distance"]["p90"] == 0.0 and move["steps"] == 3
     assert move["median_distance_by_step"] == {"0": 30.0, "3": 0.0}  # every 50 steps and the last
     assert metrics.median_distance_by_step(positions, goals, every=2) == {"0": 30.0, "2": 3.0, "3": 0.0}

@@ -19,9 +19,9 @@ def _summary(median, mean=None, excess=None, volume=0.3, **extra):
     return summary
 
 
-def _write(root, task, summary, iterations=2000, init_from=None):
+def _write(root, task, summary, iterations=2000, init_from=None, averaged_from=None):
     (root / task).mkdir(parents=True)
-    training = {"iterations": iterations, "init_from": init_from}
+    training = {"iterations": iterations, "init_from": init_from, "averaged_from": averaged_from}
     result = {"policy": "move", "policy_training": training, "steps_600": summary}
     (root / task / "metrics.json").write_text(json.dumps(result))
 
@@ -45,6 +45,11 @@ def test_two_objects_share(tmp_path):
     _write(tmp_path, "two_objects", _summary(30.0, excess=5.0, on_their_sides=0.96, on_its_side_by_sphere=[0.97, 0.99]))
     assert "both on their side 96%; sphere 1 / 2 on its side 97% / 99%" in results_table.table(tmp_path)
     assert results_table.target_met("two_objects", _summary(30.0, on_their_sides=0.9), None) == "no"
+
+
+def test_a_weight_average_is_named_by_its_sources(tmp_path):
+    _write(tmp_path, "keep", _summary(1.0, within_5_every_step=0.9), averaged_from=["keep_a", "keep_b"])
+    assert "| move (weight average of keep_a, keep_b) |" in results_table.table(tmp_path)
 
 
 def test_corrupt_metrics_file_is_a_clear_error(tmp_path):

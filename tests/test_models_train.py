@@ -127,6 +127,27 @@ def test_excursion_adds_a_penalty_only_beyond_its_radius():
         train.main("move", train.TrainConfig(excursion_radius=-1.0, **TINY))
 
 
+def test_stillness_penalises_motion_only_near_the_goal():
+    torch.manual_seed(0)
+    policy = RecurrentConvController(ControllerConfig()).eval()
+    world = sim.World(sim.SimConfig(resolution=8, smoke=False), batch_size=2)
+
+    def loss(task, stillness, radius=10.0):
+        cfg = train.TrainConfig(**{**TINY, "stillness": stillness, "stillness_radius": radius})
+        generator = torch.Generator().manual_seed(5)
+        with torch.no_grad():
+            return train._episode_loss(policy, world, get_task(task).eval, cfg, 0.001, generator, "cpu")[0].item()
+
+    # keep starts at the goal, so the falling spheres move within the radius; move starts far from it.
+    plain = loss("keep", 0.0)
+    once, twice = loss("keep", 1.0), loss("keep", 2.0)
+    assert plain < loss("keep", 1.0, radius=5.0) < once
+    assert twice - plain == pytest.approx(2 * (once - plain), rel=1e-4)
+    assert loss("move", 1.0, radius=1.0) == loss("move", 0.0)  # every sphere beyond the radius: nothing added
+    with pytest.raises(ValueError, match="stillness_radius > 0"):
+        train.main("move", train.TrainConfig(stillness_radius=0.0, **TINY))
+
+
 def test_high_goal_share_overrides_the_task_mix(tmp_path, monkeypatch):
     drawn = []
 
