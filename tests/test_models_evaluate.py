@@ -44,7 +44,11 @@ def test_short_metrics_are_the_prefix_of_the_long_episodes(policy_dir, tmp_path)
     long = run(policy_dir, tmp_path / "a")
     short = run(policy_dir, tmp_path / "b", long_steps=0, batch_size=4)
     assert "steps_20" not in short
-    assert flat(short["steps_10"]) == pytest.approx(flat(long["steps_10"]), rel=1e-5)
+    short_metrics, long_metrics = flat(short["steps_10"]), flat(long["steps_10"])
+    undefined = {key for key, value in short_metrics.items() if value is None}  # e.g. no sphere arrives
+    assert undefined == {key for key, value in long_metrics.items() if value is None}
+    defined = {key: value for key, value in short_metrics.items() if key not in undefined}
+    assert defined == pytest.approx({key: long_metrics[key] for key in defined}, rel=1e-5)
 
 
 def flat(summary: dict, prefix: str = "") -> dict:
