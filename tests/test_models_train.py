@@ -107,16 +107,20 @@ def test_smoothness_adds_a_penalty_on_the_emitters_step_to_step_change():
         train.main("move", train.TrainConfig(smoothness=-1.0, **TINY))
 
 
-def test_excursion_adds_a_penalty_only_beyond_its_radius():
+def _shaped_loss(task: str, **shaping) -> float:
+    """One seeded episode's loss under a fixed random policy at 8^3, with the given TrainConfig shaping terms."""
     torch.manual_seed(0)
     policy = RecurrentConvController(ControllerConfig()).eval()
     world = sim.World(sim.SimConfig(resolution=8, smoke=False), batch_size=2)
+    cfg = train.TrainConfig(**{**TINY, **shaping})
+    generator = torch.Generator().manual_seed(5)
+    with torch.no_grad():
+        return train._episode_loss(policy, world, get_task(task).eval, cfg, 0.001, generator, "cpu")[0].item()
 
-    def loss(excursion, radius=0.0):
-        cfg = train.TrainConfig(**{**TINY, "excursion": excursion, "excursion_radius": radius})
-        generator = torch.Generator().manual_seed(5)  # move starts on the table, far from the goal
-        with torch.no_grad():
-            return train._episode_loss(policy, world, get_task("move").eval, cfg, 0.001, generator, "cpu")[0].item()
+
+def test_excursion_adds_a_penalty_only_beyond_its_radius():
+    def loss(excursion, radius=0.0):  # move starts on the table, far from the goal
+        return _shaped_loss("move", excursion=excursion, excursion_radius=radius)
 
     plain = loss(0.0)
     assert loss(1.0, radius=1000.0) == plain  # every sphere within the radius: nothing added
@@ -128,15 +132,8 @@ def test_excursion_adds_a_penalty_only_beyond_its_radius():
 
 
 def test_stillness_penalises_motion_only_near_the_goal():
-    torch.manual_seed(0)
-    policy = RecurrentConvController(ControllerConfig()).eval()
-    world = sim.World(sim.SimConfig(resolution=8, smoke=False), batch_size=2)
-
     def loss(task, stillness, radius=10.0):
-        cfg = train.TrainConfig(**{**TINY, "stillness": stillness, "stillness_radius": radius})
-        generator = torch.Generator().manual_seed(5)
-        with torch.no_grad():
-            return train._episode_loss(policy, world, get_task(task).eval, cfg, 0.001, generator, "cpu")[0].item()
+        return _shaped_loss(task, stillness=stillness, stillness_radius=radius)
 
     # keep starts at the goal, so the falling spheres move within the radius; move starts far from it.
     plain = loss("keep", 0.0)
