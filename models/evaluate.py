@@ -137,6 +137,7 @@ def main(
     out_dir: str = "",
     progress: bool = True,
     symmetrise: bool = False,
+    min_goal_height: float | None = None,
 ) -> dict:
     """Evaluate a policy on a task and write results/<task>/metrics.json and figures.
 
@@ -154,6 +155,8 @@ def main(
         out_dir: output folder; "" -> results/<task>.
         progress: show progress bars.
         symmetrise: average the policy over the task's symmetries (models.symmetry).
+        min_goal_height: keep only the seeded episodes whose every goal is at least this high (a quick screen
+            of the goals where keep fails, with the same episodes as the full evaluation); None: all.
     """
     spec = get_task(task)
     torch.set_num_threads(threads)
@@ -172,6 +175,12 @@ def main(
     generator = torch.Generator().manual_seed(seed)
     cfg = sim.SimConfig(resolution=resolution, smoke=False)
     drawn = sample_episodes(spec.eval, episodes, generator, cfg)
+    if min_goal_height is not None:
+        chosen = (drawn.goals[..., 2] >= min_goal_height).all(dim=1).nonzero()[:, 0]  # [B'] episode indices
+        if len(chosen) == 0:
+            raise ValueError(f"no {task} episode of the {episodes} has every goal at z >= {min_goal_height}")
+        drawn = drawn.select(chosen)
+    episodes = drawn.positions.shape[0]
     mismatch = sim_mismatch(getattr(net, "training_info", {}).get("sim"), cfg)
     if mismatch:
         print(f"warning: policy was trained with a different simulator: {mismatch}")
@@ -193,6 +202,7 @@ def main(
         "policy_training": {k: v for k, v in getattr(net, "training_info", {}).items() if k != "sim"},
         "resolution": resolution,
         "seed": seed,
+        "min_goal_height": min_goal_height,
         "wall_seconds": round(time.monotonic() - began, 1),
         "sim_mismatch": mismatch,
         f"steps_{steps}": metrics.summarise(positions[:, : steps + 1], goals, outputs[:, :steps], spec.kind),

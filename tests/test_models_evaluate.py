@@ -5,6 +5,7 @@ import torch
 
 import models
 from models import evaluate
+from models.tasks import get_task, sample_episodes
 
 
 @pytest.fixture(scope="module")
@@ -80,3 +81,13 @@ def test_symmetrised_evaluation_averages_over_the_task_symmetries(policy_dir, tm
     averaged = run(policy_dir, tmp_path / "averaged", long_steps=0, symmetrise=True)
     assert plain["symmetrised_over"] == 1 and averaged["symmetrised_over"] == 8
     assert averaged["steps_10"]["emitted_volume_mean"] != plain["steps_10"]["emitted_volume_mean"]
+
+
+def test_min_goal_height_keeps_the_seeded_episodes_with_high_goals(policy_dir, tmp_path):
+    full = sample_episodes(get_task("keep").eval, 6, torch.Generator().manual_seed(evaluate.EVAL_SEED))
+    height = float(full.goals[:, 0, 2].median())
+    expected = int((full.goals[:, 0, 2] >= height).sum())
+    result = run(policy_dir, tmp_path / "high", task="keep", episodes=6, long_steps=0, min_goal_height=height)
+    assert result["steps_10"]["episodes"] == expected < 6 and result["min_goal_height"] == height
+    with pytest.raises(ValueError, match="every goal at z >= 51"):
+        run(policy_dir, tmp_path / "none", task="keep", long_steps=0, min_goal_height=51.0)
