@@ -395,6 +395,7 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
                         pretrained.PRETRAINED_DIR / cfg.export,
                         {
                             "task": task,
+                            "episodes": cfg.episodes,
                             "iterations": iteration + 1,
                             "resolution": resolution,
                             "batch_size": cfg.batch_size * world_size,

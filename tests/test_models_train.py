@@ -168,6 +168,7 @@ def test_symmetrise_trains_and_exports_the_policy_averaged_over_the_task_symmetr
     assert isinstance(exported, SymmetrisedPolicy)
     assert exported.symmetries == task_symmetries(2, scenario.fixed_goals)
     assert exported.training_info["symmetrised_in_training"] is True
+    assert exported.training_info["episodes"] == "train"
 
     # The logged loss is that of the averaged controller from the same initial weights and seeds.
     torch.manual_seed(config.seed)
