@@ -69,7 +69,10 @@ class PlaygroundScene:
         self.runner = runner
         self.cfg = runner.cfg
         self.slice_settings = SliceSettings()
-        self._dragging: set[int] = set()
+        # Open drags per sphere: viser runs a drag's start, update and end callbacks on a thread pool, so they
+        # may finish out of order; a count, not a set, still ends at zero when a start runs after its end.
+        self._drags: collections.Counter[int] = collections.Counter()
+        self._drag_lock = threading.Lock()  # one callback at a time: the last to run reads the latest position
         self._lock = threading.Lock()
         self._drawn: tuple | None = None  # what the last frame showed, to skip identical frames
         self._generation = -1
@@ -148,7 +151,7 @@ class PlaygroundScene:
             handle.remove()
         scene, radius = self.server.scene, self.cfg.sphere_radius
         spheres, goals, markers, trails = [], [], [], []
-        self._dragging.clear()
+        self._drags.clear()
         limits = tuple(zip(GOAL_LOW.tolist(), GOAL_HIGH.tolist(), strict=True))
         for k in range(snapshot.num_spheres):
             color = sphere_color(k)
@@ -186,18 +189,19 @@ class PlaygroundScene:
     def _goal_callback(self, index: int) -> Callable:
         def on_goal_moved(event: viser.TransformControlsEvent) -> None:
             handle = event.target
-            if event.phase == "start":
-                self._dragging.add(index)
-            elif event.phase == "end":
-                self._dragging.discard(index)
-            wanted = np.asarray(handle.position, dtype=np.float64)
-            goal = clamp_goal(wanted)
-            if not np.allclose(goal, wanted):
-                handle.position = goal  # the gizmo never shows a goal the world did not take
-            try:
-                self.runner.set_goal(index, goal)
-            except ValueError:
-                pass  # a task change removed this sphere while it was being dragged
+            with self._drag_lock:
+                if event.phase == "start":
+                    self._drags[index] += 1
+                elif event.phase == "end":
+                    self._drags[index] -= 1
+                wanted = np.asarray(handle.position, dtype=np.float64)
+                goal = clamp_goal(wanted)
+                if not np.allclose(goal, wanted):
+                    handle.position = goal  # the gizmo never shows a goal the world did not take
+                try:
+                    self.runner.set_goal(index, goal)
+                except ValueError:
+                    pass  # a task change removed this sphere while it was being dragged
 
         return on_goal_moved
 
@@ -248,7 +252,7 @@ class PlaygroundScene:
             # last snapshot, not with the gizmo, keeps a snapshot taken just before a drag from undoing it.
             if not np.allclose(self._world_goals[k], snapshot.goals[k], atol=1e-6):
                 self._world_goals[k] = snapshot.goals[k].copy()
-                if k not in self._dragging:
+                if self._drags[k] <= 0:
                     self._goals[k].position = snapshot.goals[k]
             trail = history.positions[:, k] if len(history.steps) >= 2 else None
             if trail is not None:
