@@ -3,6 +3,7 @@ dragging a goal out of bounds), then stops and frees its port."""
 
 import socket
 import time
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -101,3 +102,19 @@ def test_task_change_rebuilds_the_spheres(playground):
     assert wait_for(lambda: playground.loop.frames_sent > sent + 2)
     assert playground.scene.horizontal_slice.visible
     assert playground.scene.horizontal_slice.image.shape == (8, 8, 4)
+
+
+def test_drag_callbacks_finishing_out_of_order_keep_the_last_position(playground):
+    # viser runs a drag's callbacks on a thread pool; here its start finishes after its update and end.
+    scene = playground.scene
+    assert wait_for(lambda: len(scene._goals) == 1)
+    gizmo = scene._goals[0]
+    on_goal_moved = scene._goal_callback(0)
+    gizmo.position = (30.0, 40.0, 20.0)  # where the viewer's last update message left the gizmo
+    for phase in ("update", "end", "start"):
+        on_goal_moved(SimpleNamespace(target=gizmo, phase=phase))
+    assert np.allclose(playground.runner.snapshot().goals[0], [30.0, 40.0, 20.0])
+
+    # The drag is over, so a goal the world sets itself (the API, say) moves the gizmo again.
+    playground.runner.set_goal(0, np.array([50.0, 60.0, 30.0]))
+    assert wait_for(lambda: np.allclose(gizmo.position, [50.0, 60.0, 30.0])), "the gizmo stayed marked as dragged"
