@@ -19,6 +19,9 @@ brief, and the squared distance alone weighs such an excursion little against a 
 (not in the paper; 0 by default): near its goal a sphere should stop, and the slow wandering of an arrived
 sphere, not its way there, makes most of the shipped move's path excess (README, Results); the weight fades
 to 0 at R so that the way to the goal is not slowed.
+`--recompute-physics` stores only each backpropagated step's input state and reruns the simulator step in the
+backward pass (activation checkpointing): longer windows and batches fit in memory for one more simulator
+forward per backpropagated step.
 `--symmetrise` trains the policy averaged over the task's symmetries (models.symmetry), the form the shipped
 policies take, so the loss sees the controller that is evaluated.
 Every iteration's randomness (episodes, length, dropout) is seeded by (seed, rank, iteration), so a resumed
@@ -38,6 +41,7 @@ from typing import Annotated
 
 import torch
 import tyro
+from torch.utils.checkpoint import checkpoint
 from tqdm import tqdm
 
 import sim
@@ -60,6 +64,7 @@ class TrainConfig:
     min_steps: int = 80  # shortest episode, steps
     max_steps: int = 280  # longest episode, steps (the length is uniform in [min_steps, max_steps])
     backprop_steps: int = 80  # truncated BPTT: gradients flow through the last this many steps
+    recompute_physics: bool = False  # keep only each window step's input state, rerun the step in backward
     lr: float = 1e-3  # Adam learning rate (the paper: stable in [1e-4, 1e-3])
     lr_final: float | None = None  # cosine decay to this at the last iteration (of `iterations`); None: constant lr
     grad_clip: float = 1.0  # max global gradient norm
@@ -119,7 +124,10 @@ def _episode_loss(policy, world: sim.World, scenario: Scenario, cfg: TrainConfig
     changes = 0  # terms in those sums: one fewer than the window's steps without a warm-up
     for _ in range(window):
         outputs, h = policy(state.positions, state.velocities, goals, h)  # [B, G, G]
-        state = world.step(state, outputs)
+        if cfg.recompute_physics:  # the policy stays outside: DDP's forward must not rerun inside backward
+            state = checkpoint(world.step, state, outputs, use_reentrant=False)
+        else:
+            state = world.step(state, outputs)
         squared = ((state.positions - goals) ** 2).sum(dim=-1)  # [B, K]
         path = path + squared.sum(dim=1)
         if cfg.excursion > 0:  # the clamp keeps the norm's gradient finite at the goal itself

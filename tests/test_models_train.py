@@ -107,6 +107,27 @@ def test_smoothness_adds_a_penalty_on_the_emitters_step_to_step_change():
         train.main("move", train.TrainConfig(smoothness=-1.0, **TINY))
 
 
+def test_recomputing_the_physics_in_backward_gives_the_same_gradients():
+    torch.manual_seed(0)
+    policy = RecurrentConvController(ControllerConfig()).eval()
+    world = sim.World(sim.SimConfig(resolution=8, smoke=False), batch_size=2)
+
+    def gradients(recompute):
+        cfg = train.TrainConfig(**{**TINY, "recompute_physics": recompute})
+        policy.zero_grad()
+        loss, *_ = train._episode_loss(
+            policy, world, get_task("move").eval, cfg, 0.001, torch.Generator().manual_seed(5), "cpu"
+        )
+        loss.backward()
+        return loss.item(), [p.grad.clone() for p in policy.parameters()]
+
+    (stored_loss, stored), (recomputed_loss, recomputed) = gradients(False), gradients(True)
+    assert recomputed_loss == stored_loss
+    assert any(g.abs().sum() > 0 for g in stored)
+    for a, b in zip(stored, recomputed):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-8)
+
+
 def _shaped_loss(task: str, **shaping) -> float:
     """One seeded episode's loss under a fixed random policy at 8^3, with the given TrainConfig shaping terms."""
     torch.manual_seed(0)
