@@ -41,7 +41,6 @@ from typing import Annotated
 
 import torch
 import tyro
-from torch.utils.checkpoint import checkpoint
 from tqdm import tqdm
 
 import sim
@@ -50,6 +49,7 @@ from models.controller import ControllerConfig, RecurrentConvController
 from models.pretrained import sim_mismatch
 from models.symmetry import SymmetrisedPolicy, task_symmetries
 from models.tasks import Scenario, get_task, sample_episodes
+from sim.rollout import advance
 
 
 @dataclasses.dataclass(frozen=True)
@@ -124,10 +124,8 @@ def _episode_loss(policy, world: sim.World, scenario: Scenario, cfg: TrainConfig
     changes = 0  # terms in those sums: one fewer than the window's steps without a warm-up
     for _ in range(window):
         outputs, h = policy(state.positions, state.velocities, goals, h)  # [B, G, G]
-        if cfg.recompute_physics:  # the policy stays outside: DDP's forward must not rerun inside backward
-            state = checkpoint(world.step, state, outputs, use_reentrant=False)
-        else:
-            state = world.step(state, outputs)
+        # Only the simulator step is recomputed: DDP's forward must not rerun inside the backward pass.
+        state = advance(world, state, outputs, recompute=cfg.recompute_physics)
         squared = ((state.positions - goals) ** 2).sum(dim=-1)  # [B, K]
         path = path + squared.sum(dim=1)
         if cfg.excursion > 0:  # the clamp keeps the norm's gradient finite at the goal itself
