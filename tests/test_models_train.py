@@ -115,14 +115,19 @@ def test_recomputing_the_physics_in_backward_gives_the_same_gradients():
     def gradients(recompute):
         cfg = train.TrainConfig(**{**TINY, "recompute_physics": recompute})
         policy.zero_grad()
-        loss, *_ = train._episode_loss(
-            policy, world, get_task("move").eval, cfg, 0.001, torch.Generator().manual_seed(5), "cpu"
-        )
+        kept = []  # what autograd stores for the backward pass (the checkpointed steps store inside their own)
+        with torch.autograd.graph.saved_tensors_hooks(lambda t: kept.append(t.numel()) or t, lambda t: t):
+            loss, *_ = train._episode_loss(
+                policy, world, get_task("move").eval, cfg, 0.001, torch.Generator().manual_seed(5), "cpu"
+            )
         loss.backward()
-        return loss.item(), [p.grad.clone() for p in policy.parameters()]
+        return loss.item(), [p.grad.clone() for p in policy.parameters()], sum(kept)
 
-    (stored_loss, stored), (recomputed_loss, recomputed) = gradients(False), gradients(True)
+    stored_loss, stored, stored_size = gradients(False)
+    recomputed_loss, recomputed, recomputed_size = gradients(True)
     assert recomputed_loss == stored_loss
+    # 0.61 at 8^3 (the policy's share of what is stored shrinks with the grid: 32^3 keeps 0.64 MB a step, not 6.9)
+    assert recomputed_size < 0.8 * stored_size, (recomputed_size, stored_size)
     assert any(g.abs().sum() > 0 for g in stored)
     for a, b in zip(stored, recomputed):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-8)
