@@ -257,12 +257,16 @@ def _training_log(run_dir: pathlib.Path, start_iteration: int):
 # Feature scales a fine-tune may change from its --init-from policy: the maps keep their meaning and shape,
 # only their size changes (a larger velocity_horizon amplifies the velocity maps, say).
 OBSERVATION_GAINS = ("length_scale", "speed_scale", "velocity_horizon")
+# Controller fields no weight depends on, which a fine-tune may change as well.
+WEIGHTLESS_FIELDS = ("dropout",)
 
 
-def _with_observation_gains(source: ControllerConfig, target: ControllerConfig) -> ControllerConfig:
-    """source's config with target's OBSERVATION_GAINS: equal to target when the weights carry over."""
+def _with_changeable_fields(source: ControllerConfig, target: ControllerConfig) -> ControllerConfig:
+    """source's config with target's OBSERVATION_GAINS and WEIGHTLESS_FIELDS: equal to target when the weights
+    carry over."""
     gains = {name: getattr(target.scales, name) for name in OBSERVATION_GAINS}
-    return dataclasses.replace(source, scales=dataclasses.replace(source.scales, **gains))
+    weightless = {name: getattr(target, name) for name in WEIGHTLESS_FIELDS}
+    return dataclasses.replace(source, scales=dataclasses.replace(source.scales, **gains), **weightless)
 
 
 def _tensorboard(run_dir: pathlib.Path):
@@ -310,10 +314,11 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
         source = pretrained.load_pretrained(init_from)
         if isinstance(source, SymmetrisedPolicy):  # fine-tune the weights its averaged copies share
             source = source.policy
-        if _with_observation_gains(source.config, cfg.controller) != cfg.controller:
+        if _with_changeable_fields(source.config, cfg.controller) != cfg.controller:
+            changeable = ", ".join(OBSERVATION_GAINS + WEIGHTLESS_FIELDS)
             raise ValueError(
                 f"--init-from {init_from}: its controller config {source.config} differs from "
-                f"this run's {cfg.controller} (only {', '.join(OBSERVATION_GAINS)} may differ)"
+                f"this run's {cfg.controller} (only {changeable} may differ)"
             )
         policy.load_state_dict(source.state_dict())
     policy.to(device).train()
