@@ -137,6 +137,31 @@ def on_their_sides(positions: torch.Tensor) -> torch.Tensor:
     return on_its_side(positions).all(dim=1)
 
 
+def two_objects_failures(positions: torch.Tensor, sphere_radius: float = 10.0, contact_gap: float = 1.0) -> dict:
+    """How two-objects episodes fail: of the episodes in which not both spheres end on their side, the shares in
+    which one of them does, in which the spheres touched (centres within 2 radii + `contact_gap` at some step)
+    and in which a sphere left short of its side ends in the air (more than `contact_gap` above resting height).
+
+    Returns {"episodes": n, "one_on_its_side": ..., "touched": ..., "short_one_in_the_air": ...}, plus "touched"
+    over all episodes as "touched_all"; n = 0 gives only {"episodes": 0, "touched_all": ...}.
+    """
+    gap = (positions[:, :, 0] - positions[:, :, 1]).norm(dim=-1).amin(dim=1)  # [B]: closest centre distance
+    touched = gap <= 2 * sphere_radius + contact_gap
+    sides = on_its_side(positions)  # [B, 2]
+    failed = ~sides.all(dim=1)
+    result = {"episodes": int(failed.sum()), "touched_all": touched.double().mean().item()}
+    if not failed.any():
+        return result
+    in_the_air = positions[:, -1, :, 2] > sphere_radius + contact_gap  # [B, 2]
+    short_in_the_air = (in_the_air & ~sides).any(dim=1)
+    return {
+        **result,
+        "one_on_its_side": sides[failed].any(dim=1).double().mean().item(),
+        "touched": touched[failed].double().mean().item(),
+        "short_one_in_the_air": short_in_the_air[failed].double().mean().item(),
+    }
+
+
 def share_by_goal_height(
     success: torch.Tensor, goals: torch.Tensor, edges: tuple[float, ...] = GOAL_HEIGHT_EDGES
 ) -> dict[str, dict]:
@@ -260,4 +285,5 @@ def summarise(positions: torch.Tensor, goals: torch.Tensor, outputs: torch.Tenso
     if task_kind == "two_objects":
         summary["on_their_sides"] = on_their_sides(positions).double().mean().item()
         summary["on_its_side_by_sphere"] = on_its_side(positions).double().mean(dim=0).tolist()
+        summary["failures"] = two_objects_failures(positions)
     return summary

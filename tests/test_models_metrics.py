@@ -58,6 +58,24 @@ def test_two_objects_sides():
     assert metrics.on_its_side(positions).tolist() == [[True, True], [True, False], [False, True]]
 
 
+def test_two_objects_failures_tell_collisions_and_stranded_spheres_apart():
+    positions = torch.zeros(3, 3, 2, 3, dtype=torch.float64)  # B=3, T+1=3, K=2
+    positions[..., 2] = 10.0  # resting on the table
+    positions[:, :, 0, 0], positions[:, :, 1, 0] = 30.0, 70.0  # 40 apart
+    positions[:, -1, 0, 0], positions[:, -1, 1, 0] = 5.0, 95.0  # episode 0: both on their side, never touching
+    positions[1, 1, 1, 0] = 50.0  # episode 1: sphere 2 touches sphere 1 (gap 20), then sphere 1 ends short
+    positions[1, -1, 0, 0] = 40.0
+    positions[2, -1, 1] = torch.tensor([60.0, 0.0, 35.0])  # episode 2: sphere 2 ends short, held in the air
+    failures = metrics.two_objects_failures(positions)
+    assert failures == {
+        "episodes": 2, "touched_all": pytest.approx(1 / 3), "one_on_its_side": 1.0, "touched": 0.5,
+        "short_one_in_the_air": 0.5,
+    }  # fmt: skip
+    assert metrics.two_objects_failures(positions[:1]) == {"episodes": 0, "touched_all": 0.0}
+    summary = metrics.summarise(positions, torch.zeros(3, 2, 3), torch.zeros(3, 2, 8, 8), "two_objects")
+    assert summary["failures"] == failures
+
+
 def test_summaries():
     goals = torch.tensor([[[50.0, 50.0, 20.0]], [[50.0, 50.0, 20.0]]], dtype=torch.float64)
     positions = goals[:, None].repeat(1, 4, 1, 1)  # B=2, T+1=4
