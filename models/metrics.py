@@ -137,22 +137,22 @@ def on_their_sides(positions: torch.Tensor) -> torch.Tensor:
     return on_its_side(positions).all(dim=1)
 
 
-def two_objects_failures(positions: torch.Tensor, sphere_radius: float = 10.0, contact_gap: float = 1.0) -> dict:
+def two_objects_failures(positions: torch.Tensor, sphere_radius: float = 10.0, tolerance: float = 1.0) -> dict:
     """How two-objects episodes fail: of the episodes in which not both spheres end on their side, the shares in
-    which one of them does, in which the spheres touched (centres within 2 radii + `contact_gap` at some step)
-    and in which a sphere left short of its side ends in the air (more than `contact_gap` above resting height).
+    which one of them does, in which the spheres touched (centres within 2 radii + `tolerance` at some step)
+    and in which a sphere left short of its side ends in the air (more than `tolerance` above resting height).
 
     Returns {"episodes": n, "one_on_its_side": ..., "touched": ..., "short_one_in_the_air": ...}, plus "touched"
     over all episodes as "touched_all"; n = 0 gives only {"episodes": 0, "touched_all": ...}.
     """
     gap = (positions[:, :, 0] - positions[:, :, 1]).norm(dim=-1).amin(dim=1)  # [B]: closest centre distance
-    touched = gap <= 2 * sphere_radius + contact_gap
+    touched = gap <= 2 * sphere_radius + tolerance
     sides = on_its_side(positions)  # [B, 2]
     failed = ~sides.all(dim=1)
     result = {"episodes": int(failed.sum()), "touched_all": touched.double().mean().item()}
     if not failed.any():
         return result
-    in_the_air = positions[:, -1, :, 2] > sphere_radius + contact_gap  # [B, 2]
+    in_the_air = positions[:, -1, :, 2] > sphere_radius + tolerance  # [B, 2]
     short_in_the_air = (in_the_air & ~sides).any(dim=1)
     return {
         **result,
