@@ -114,6 +114,29 @@ def emitted_volume(outputs: torch.Tensor) -> torch.Tensor:
     return outputs.flatten(1).mean(dim=1)
 
 
+def volume_share_by_tile_distance(
+    positions: torch.Tensor, outputs: torch.Tensor, domain_size: float = 100.0, edges=(10.0, 20.0, 30.0)
+) -> dict[str, float]:
+    """Where the emitted volume goes: its share from the tiles whose centre lies within each band of horizontal
+    distance (units) to the nearest sphere, at the state the outputs were computed from. Keyed "0-10", ...,
+    "30+" for the default edges. A policy that holds a sphere with the jets beneath it has most of its volume in
+    the first bands; one that keeps every emitter half on, in the last, where most tiles are."""
+    grid = outputs.shape[-1]
+    centres = (torch.arange(grid, dtype=positions.dtype) + 0.5) * (domain_size / grid)  # [G]
+    xy = positions[:, :-1, :, :2]  # [B, T, K, 2]: the state each step's outputs saw
+    dx = centres.view(1, 1, 1, grid, 1) - xy[..., 0, None, None]  # [B, T, K, G, 1]
+    dy = centres.view(1, 1, 1, 1, grid) - xy[..., 1, None, None]  # [B, T, K, 1, G]
+    nearest = (dx**2 + dy**2).sqrt().amin(dim=2)  # [B, T, G, G]
+    bounds = (0.0, *edges, math.inf)
+    total = outputs.sum().clamp_min(1e-12)
+    return {
+        (f"{low:g}-{high:g}" if high < math.inf else f"{low:g}+"): (
+            outputs[(nearest >= low) & (nearest < high)].sum() / total
+        ).item()
+        for low, high in zip(bounds[:-1], bounds[1:])
+    }
+
+
 def emitter_change(outputs: torch.Tensor) -> torch.Tensor:
     """[B]: mean |u_k - u_{k-1}| over the steps and the emitters: 0 for steady jets, 1 for all-on/all-off flicker."""
     return (outputs[:, 1:] - outputs[:, :-1]).abs().flatten(1).mean(dim=1)
@@ -262,6 +285,7 @@ def summarise(positions: torch.Tensor, goals: torch.Tensor, outputs: torch.Tenso
         "median_horizontal_distance_by_step": median_horizontal_distance_by_step(positions, goals),
         "off_table_final": off_table(positions).double().mean().item(),
         "emitted_volume_mean": emitted_volume(outputs).mean().item(),
+        "volume_share_by_tile_distance": volume_share_by_tile_distance(positions, outputs),
         "emitter_change_mean": emitter_change(outputs).mean().item(),
         "velocity_reversal_share": velocity_reversal_share(positions).mean().item(),
     }

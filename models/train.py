@@ -10,6 +10,9 @@ eq. (loss) through the last `backprop_steps` (truncated BPTT):
     L = |x_N - g|^2 + alpha * sum_k |x_k - g|^2 + beta * sum_k |u_k|^2,   alpha = 1 / N,
 
 summed over spheres, averaged over the batch, k running over the backpropagated window of N steps.
+`--energy-norm absolute` replaces the energy term by beta * sum_k sum_i u_k,i (not in the paper): the outputs
+are >= 0, so this is the emitted volume itself, and unlike the square it does not spare the many weak jets
+that make most of a move policy's volume.
 `--smoothness` adds gamma * sum_k |u_k - u_{k-1}|^2 (not in the paper; 0 by default): the trained policies
 rock a held sphere back and forth from step to step (README, Results), which the path excess counts in full.
 `--excursion` adds (epsilon / N) * sum_k max(|x_k - g| - r, 0)^2 per sphere, r = `--excursion-radius` (not in
@@ -37,7 +40,7 @@ import math
 import os
 import pathlib
 import time
-from typing import Annotated
+from typing import Annotated, Literal
 
 import torch
 import tyro
@@ -69,6 +72,7 @@ class TrainConfig:
     lr_final: float | None = None  # cosine decay to this at the last iteration (of `iterations`); None: constant lr
     grad_clip: float = 1.0  # max global gradient norm
     beta: float | None = None  # energy weight; None: the task's (0.001, energy 0.02)
+    energy_norm: Literal["squared", "absolute"] = "squared"  # beta * sum_k |u_k|^2 (paper), or sum_k |u_k|_1
     smoothness: float = 0.0  # weight gamma of sum_k |u_k - u_{k-1}|^2, the emitters' step-to-step change
     excursion: float = 0.0  # weight epsilon of (1/N) sum_k max(|x_k - g| - excursion_radius, 0)^2
     excursion_radius: float = 3.0  # distance from the goal, units, beyond which the excursion term counts
@@ -115,7 +119,7 @@ def _episode_loss(policy, world: sim.World, scenario: Scenario, cfg: TrainConfig
 
     window = min(cfg.backprop_steps, steps)
     path = torch.zeros(cfg.batch_size, device=device, dtype=dtype)  # sum_k |x_k - g|^2, [B]
-    energy = torch.zeros_like(path)  # sum_k |u_k|^2, [B]
+    energy = torch.zeros_like(path)  # sum_k |u_k|^2 or sum_k |u_k|_1 (cfg.energy_norm), [B]
     volume = torch.zeros_like(path)  # sum_k mean(u_k), [B]
     change = torch.zeros_like(path)  # sum_k |u_k - u_{k-1}|^2, [B]
     change_mean = torch.zeros_like(path)  # sum_k mean(|u_k - u_{k-1}|), [B]
@@ -134,7 +138,7 @@ def _episode_loss(policy, world: sim.World, scenario: Scenario, cfg: TrainConfig
         if cfg.stillness > 0:
             nearness = torch.relu(1.0 - squared.clamp_min(1e-12).sqrt() / cfg.stillness_radius)  # [B, K]
             motion = motion + (nearness * (state.velocities**2).sum(dim=-1)).sum(dim=1)
-        energy = energy + (outputs**2).sum(dim=(1, 2))
+        energy = energy + (outputs**2 if cfg.energy_norm == "squared" else outputs).sum(dim=(1, 2))
         volume = volume + outputs.detach().mean(dim=(1, 2))
         if previous is not None:
             difference = outputs - previous  # [B, G, G]
@@ -289,6 +293,8 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
     cfg = config if checkpoint is None else _resumed_config(checkpoint, config, task, checkpoint_path)
     if not cfg.min_steps <= cfg.max_steps or cfg.backprop_steps < 1 or cfg.backprop_steps > cfg.min_steps:
         raise ValueError("need 1 <= backprop_steps <= min_steps <= max_steps")
+    if cfg.energy_norm not in ("squared", "absolute"):
+        raise ValueError(f"energy_norm must be 'squared' or 'absolute', got '{cfg.energy_norm}'")
     if not cfg.smoothness >= 0:
         raise ValueError(f"smoothness must be >= 0, got {cfg.smoothness}")
     if not (cfg.excursion >= 0 and cfg.excursion_radius >= 0):
@@ -411,6 +417,7 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
                             "resolution": resolution,
                             "batch_size": cfg.batch_size * world_size,
                             "beta": beta,
+                            "energy_norm": cfg.energy_norm,
                             "smoothness": cfg.smoothness,
                             "excursion": [cfg.excursion, cfg.excursion_radius],
                             "stillness": [cfg.stillness, cfg.stillness_radius],

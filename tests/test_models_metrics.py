@@ -174,3 +174,24 @@ def test_emitter_change_and_velocity_reversals_tell_flicker_from_steady_control(
     assert metrics.velocity_reversal_share(half).item() == pytest.approx(0.5)
     summary = metrics.summarise(shaken, torch.tensor([[[0.0, 0.0, 10.0]]]), flicker[:, :3], "keep")
     assert summary["emitter_change_mean"] == pytest.approx(1.0) and summary["velocity_reversal_share"] == 1.0
+
+
+def test_volume_share_by_tile_distance_tells_jets_beneath_the_sphere_from_jets_everywhere():
+    at_corner_tile = path([6.25, 6.25, 10], [6.25, 6.25, 10])  # over tile (0, 0)'s centre; tiles 12.5 wide
+    beneath = torch.zeros(1, 1, 8, 8, dtype=torch.float64)
+    beneath[..., 0, 0] = 0.8
+    everywhere = torch.full((1, 1, 8, 8), 0.5, dtype=torch.float64)
+    assert metrics.volume_share_by_tile_distance(at_corner_tile, beneath) == {
+        "0-10": 1.0,
+        "10-20": 0.0,
+        "20-30": 0.0,
+        "30+": 0.0,
+    }
+    # tile distances 0; 12.5 (x2) and 17.7; 25 (x2) and 28.0 (x2); the other 56 tiles beyond 30
+    assert metrics.volume_share_by_tile_distance(at_corner_tile, everywhere) == pytest.approx(
+        {"0-10": 1 / 64, "10-20": 3 / 64, "20-30": 4 / 64, "30+": 56 / 64}
+    )
+    two_spheres = torch.cat([at_corner_tile, path([93.75, 6.25, 10], [93.75, 6.25, 10])], dim=2)  # tile (7, 0) too
+    assert metrics.volume_share_by_tile_distance(two_spheres, everywhere)["0-10"] == pytest.approx(2 / 64)
+    summary = metrics.summarise(at_corner_tile, torch.tensor([[[6.25, 6.25, 10.0]]]), beneath, "keep")
+    assert summary["volume_share_by_tile_distance"]["0-10"] == 1.0

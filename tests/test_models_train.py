@@ -107,6 +107,29 @@ def test_smoothness_adds_a_penalty_on_the_emitters_step_to_step_change():
         train.main("move", train.TrainConfig(smoothness=-1.0, **TINY))
 
 
+def test_absolute_energy_norm_penalises_the_emitted_volume_itself():
+    torch.manual_seed(0)
+    policy = RecurrentConvController(ControllerConfig()).eval()
+    world = sim.World(sim.SimConfig(resolution=8, smoke=False), batch_size=2)
+
+    def loss_and_volume(norm, beta):
+        cfg = train.TrainConfig(**{**TINY, "energy_norm": norm})
+        generator = torch.Generator().manual_seed(5)
+        with torch.no_grad():
+            loss, _, volume, _ = train._episode_loss(policy, world, get_task("move").train, cfg, beta, generator, "cpu")
+        return loss.item(), volume
+
+    plain, volume = loss_and_volume("absolute", 0.0)
+    absolute, _ = loss_and_volume("absolute", 1.0)
+    squared, _ = loss_and_volume("squared", 1.0)
+    window, tiles = TINY["backprop_steps"], 64
+    # sum_k sum_i u_k,i = window * tiles * (mean output), averaged over the batch
+    assert absolute - plain == pytest.approx(window * tiles * volume.mean().item(), rel=1e-4)
+    assert plain < squared < absolute  # outputs in (0, 1): u^2 < u
+    with pytest.raises(ValueError, match="energy_norm must be"):
+        train.main("move", train.TrainConfig(energy_norm="cubed", **TINY))
+
+
 def test_recomputing_the_physics_in_backward_gives_the_same_gradients():
     torch.manual_seed(0)
     policy = RecurrentConvController(ControllerConfig()).eval()
