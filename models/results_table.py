@@ -30,7 +30,7 @@ TARGET = {
 }
 
 
-def _read(results_dir: pathlib.Path, task: str) -> dict | None:
+def read_metrics(results_dir: pathlib.Path, task: str) -> dict | None:
     path = results_dir / task / "metrics.json"
     if not path.exists():
         return None
@@ -90,10 +90,10 @@ def table(results_dir: pathlib.Path = RESULTS_DIR, steps: int = 600, long_steps:
         f"| task | paper | target | policy (iterations) | ours, {steps} steps | ours, {long_steps} steps | met |",
         "|---|---|---|---|---|---|---|",
     ]
-    move = _read(results_dir, "move")
+    move = read_metrics(results_dir, "move")
     move_summary = move.get(f"steps_{steps}") if move else None
     for task in PAPER:
-        result = _read(results_dir, task)
+        result = read_metrics(results_dir, task)
         if result is None:
             lines.append(f"| {task} | {PAPER[task]} | {TARGET[task]} | - | not evaluated | not evaluated | - |")
             continue
