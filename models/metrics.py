@@ -225,6 +225,45 @@ def share_by_goal_region(success: torch.Tensor, goals: torch.Tensor, domain_size
     return regions
 
 
+def lost_spheres(
+    positions: torch.Tensor, goals: torch.Tensor, outputs: torch.Tensor, domain_size: float = 100.0, rise: float = 10.0
+) -> dict:
+    """How spheres (one per episode) that end off the table got there.
+
+    For every episode whose sphere ends outside the table's footprint: whether it had come within 5 units of its
+    goal before it first left the footprint ("arrived_first"), whether it had risen more than `rise` units above
+    its goal by then ("rose_above_goal"), the first step outside ("median_exit_step"), the highest it rose above
+    its goal before it ("median_peak_above_goal"), and the mean emitter output over the steps it spent more than
+    `rise` above its goal ("output_while_above", over the episodes that rose; the emitters can only push up, so a
+    sphere lifted by the plume it was sent up on can only wait for that plume to pass). Shares are over the n
+    lost episodes; n = 0 gives only {"episodes": 0}.
+    """
+    lost = off_table(positions, domain_size)[:, 0]  # [B]
+    if not lost.any():
+        return {"episodes": 0}
+    path, goal, emitted = positions[lost, :, 0], goals[lost, 0], outputs[lost]  # [n, T+1, 3], [n, 3], [n, T, G, G]
+    outside = ((path[..., :2] < 0) | (path[..., :2] > domain_size)).any(dim=-1)  # [n, T+1]
+    exit_step = outside.int().argmax(dim=1)  # [n]
+    before = torch.arange(path.shape[1])[None] < exit_step[:, None]  # [n, T+1]
+    near = (path - goal[:, None]).norm(dim=-1) < WITHIN
+    height = path[..., 2] - goal[:, None, 2]  # [n, T+1]
+    peak = height.masked_fill(~before, -math.inf).amax(dim=1)  # [n]
+    above = (height > rise) & before  # [n, T+1]
+    mean_output = emitted.flatten(2).mean(dim=2)  # [n, T], the output of step k acts on state k
+    rose = above.any(dim=1)
+    summary = {
+        "episodes": int(lost.sum()),
+        "arrived_first": (near & before).any(dim=1).double().mean().item(),
+        "rose_above_goal": rose.double().mean().item(),
+        "median_exit_step": torch.quantile(exit_step.double(), 0.5).item(),
+        "median_peak_above_goal": torch.quantile(peak.double(), 0.5).item(),
+    }
+    if rose.any():
+        weights = above[:, :-1].double()
+        summary["output_while_above"] = ((mean_output * weights).sum() / weights.sum()).item()
+    return summary
+
+
 def first_exits(positions: torch.Tensor, goals: torch.Tensor, domain_size: float = 100.0) -> dict:
     """How held spheres (one per episode) first leave the 5-unit ball around their goal.
 
@@ -292,6 +331,7 @@ def summarise(positions: torch.Tensor, goals: torch.Tensor, outputs: torch.Tenso
     one_sphere = positions.shape[2] == 1
     if one_sphere:
         summary["within_5_final_by_goal_height"] = share_by_goal_height((final < WITHIN)[:, 0], goals)
+        summary["lost_spheres"] = lost_spheres(positions, goals, outputs)
     if task_kind == "keep":
         largest = max_distance(positions, goals)  # [B, K]
         held = (largest < WITHIN).all(dim=1)  # [B]

@@ -195,3 +195,22 @@ def test_volume_share_by_tile_distance_tells_jets_beneath_the_sphere_from_jets_e
     assert metrics.volume_share_by_tile_distance(two_spheres, everywhere)["0-10"] == pytest.approx(2 / 64)
     summary = metrics.summarise(at_corner_tile, torch.tensor([[[6.25, 6.25, 10.0]]]), beneath, "keep")
     assert summary["volume_share_by_tile_distance"]["0-10"] == 1.0
+
+
+def test_lost_spheres_tell_a_sphere_lifted_past_its_goal_from_one_that_never_arrived():
+    goal = [50.0, 50.0, 30.0]
+    lifted = path([50, 50, 10], [50, 50, 30], [50, 50, 45], [80, 50, 50], [101, 50, 40], [120, 50, 10])
+    stray = path([95, 50, 10], [98, 50, 12], [101, 50, 12], [104, 50, 10], [106, 50, 10], [108, 50, 10])
+    held = path([50, 50, 10], [50, 50, 30], [50, 50, 30], [50, 50, 30], [50, 50, 30], [50, 50, 30])
+    positions = torch.cat([lifted, stray, held])
+    goals = torch.tensor([goal] * 3, dtype=torch.float64)[:, None]
+    outputs = torch.ones(3, 5, 8, 8, dtype=torch.float64)
+    outputs[0, 2:] = 0.1  # the lifted sphere's emitters are nearly off from step 2 on
+    lost = metrics.lost_spheres(positions, goals, outputs)
+    assert lost["episodes"] == 2
+    assert lost["arrived_first"] == 0.5 and lost["rose_above_goal"] == 0.5
+    assert lost["median_exit_step"] == pytest.approx(3.0)  # steps 4 and 2
+    assert lost["median_peak_above_goal"] == pytest.approx((20.0 + -18.0) / 2)
+    assert lost["output_while_above"] == pytest.approx(0.1)  # steps 2 and 3: 15 and 20 above the goal
+    assert metrics.lost_spheres(held, goals[2:], outputs[2:]) == {"episodes": 0}
+    assert metrics.summarise(positions, goals, outputs, "move")["lost_spheres"] == lost
