@@ -234,9 +234,9 @@ def lost_spheres(
     goal before it first left the footprint ("arrived_first"), whether it had risen more than `rise` units above
     its goal by then ("rose_above_goal"), the first step outside ("median_exit_step"), the highest it rose above
     its goal before it ("median_peak_above_goal"), and the mean emitter output over the steps it spent more than
-    `rise` above its goal ("output_while_above", over the episodes that rose; the emitters can only push up, so a
-    sphere lifted by the plume it was sent up on can only wait for that plume to pass). Shares are over the n
-    lost episodes; n = 0 gives only {"episodes": 0}.
+    `rise` above its goal ("output_while_above", over the episodes that rose: the emitters can only push up, and
+    a sphere above its goal comes down only as fast as the fluid beneath it slows). Shares are over the n lost
+    episodes; n = 0 gives only {"episodes": 0}.
     """
     lost = off_table(positions, domain_size)[:, 0]  # [B]
     if not lost.any():

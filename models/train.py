@@ -11,8 +11,8 @@ eq. (loss) through the last `backprop_steps` (truncated BPTT):
 
 summed over spheres, averaged over the batch, k running over the backpropagated window of N steps.
 `--energy-norm absolute` replaces the energy term by beta * sum_k sum_i u_k,i (not in the paper): the outputs
-are >= 0, so this is the emitted volume itself, and unlike the square it does not spare the many weak jets
-that make most of a move policy's volume.
+are >= 0, so this is the emitted volume itself, and unlike the square it does not spare weak jets: most of a
+move policy's volume comes from jets far from its sphere (metrics.volume_share_by_tile_distance).
 `--smoothness` adds gamma * sum_k |u_k - u_{k-1}|^2 (not in the paper; 0 by default): the trained policies
 rock a held sphere back and forth from step to step (README, Results), which the path excess counts in full.
 `--excursion` adds (epsilon / N) * sum_k max(|x_k - g| - r, 0)^2 per sphere, r = `--excursion-radius` (not in
