@@ -18,9 +18,13 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 from models.evaluate import RESULTS_DIR  # noqa: E402
-from models.results_table import against_move, read_metrics  # noqa: E402
-
-CUT_TARGET, RATIO_TARGET = 0.70, 1.5  # the energy target
+from models.results_table import (  # noqa: E402
+    ENERGY_CUT_TARGET,
+    ENERGY_RATIO_TARGET,
+    against_move,
+    read_metrics,
+    target_met,
+)
 
 
 def frontier(results_dir: pathlib.Path = RESULTS_DIR, steps: int = 600) -> list[dict]:
@@ -50,7 +54,7 @@ def frontier(results_dir: pathlib.Path = RESULTS_DIR, steps: int = 600) -> list[
                 "off_table": summary.get("off_table_final"),  # absent from metrics written before it existed
                 "cut": cut,
                 "ratio": ratio,
-                "met": cut >= CUT_TARGET and ratio <= RATIO_TARGET,
+                "met": target_met("energy", summary, move_summary) == "yes",
             }
         )
     return sorted(rows, key=lambda row: row["cut"])
@@ -79,8 +83,9 @@ def _label(row: dict) -> str:
 
 def plot(rows: list[dict], path: pathlib.Path) -> None:
     fig, ax = plt.subplots(figsize=(7, 5))
-    top = max([RATIO_TARGET * 1.5, *(row["ratio"] * 1.1 for row in rows)])
-    ax.fill_between([100 * CUT_TARGET, 100], 0, RATIO_TARGET, color="tab:green", alpha=0.15, label="target")
+    top = max([ENERGY_RATIO_TARGET * 1.5, *(row["ratio"] * 1.1 for row in rows)])
+    target_cuts = [100 * ENERGY_CUT_TARGET, 100]
+    ax.fill_between(target_cuts, 0, ENERGY_RATIO_TARGET, color="tab:green", alpha=0.15, label="target")
     ax.scatter([100 * row["cut"] for row in rows], [row["ratio"] for row in rows], color="tab:blue")
     for row in rows:
         point = (100 * row["cut"], row["ratio"])

@@ -29,6 +29,9 @@ TARGET = {
     "energy": "volume cut >= 70%, mean distance <= 1.5x move's",
 }
 
+# The energy target: emitted volume cut against move, and mean final distance as a multiple of move's.
+ENERGY_CUT_TARGET, ENERGY_RATIO_TARGET = 0.70, 1.5
+
 
 def read_metrics(results_dir: pathlib.Path, task: str) -> dict | None:
     path = results_dir / task / "metrics.json"
@@ -79,7 +82,7 @@ def target_met(task: str, summary: dict, move_summary: dict | None) -> str:
         met = summary["on_their_sides"] >= 0.95
     elif task == "energy" and move_summary is not None:
         cut, ratio = against_move(summary, move_summary)
-        met = cut >= 0.70 and ratio <= 1.5
+        met = cut >= ENERGY_CUT_TARGET and ratio <= ENERGY_RATIO_TARGET
     else:
         return "-"
     return "yes" if met else "no"
