@@ -10,6 +10,7 @@ import math
 
 import torch
 
+from models.features import FeatureScales, tile_centres
 from models.tasks import GOAL_HIGH, GOAL_LOW
 
 WITHIN = 5.0  # domain units: the paper's tolerance
@@ -70,8 +71,13 @@ def median_horizontal_distance_by_step(
 
 def off_table(positions: torch.Tensor, domain_size: float = 100.0) -> torch.Tensor:
     """[B, K] bool: the sphere's centre ends outside the table's footprint (x or y outside [0, domain_size])."""
-    final_xy = positions[:, -1, :, :2]
-    return ((final_xy < 0) | (final_xy > domain_size)).any(dim=-1)
+    return outside_table(positions[:, -1], domain_size)
+
+
+def outside_table(points: torch.Tensor, domain_size: float = 100.0) -> torch.Tensor:
+    """[...] bool for points [..., 3]: the centre lies outside the table's footprint [0, domain_size]^2."""
+    xy = points[..., :2]
+    return ((xy < 0) | (xy > domain_size)).any(dim=-1)
 
 
 def path_excess_percent(positions: torch.Tensor, min_straight: float = 1.0) -> torch.Tensor:
@@ -122,7 +128,7 @@ def volume_share_by_tile_distance(
     "30+" for the default edges. A policy that holds a sphere with the jets beneath it has most of its volume in
     the first bands; one that keeps every emitter half on, in the last, where most tiles are."""
     grid = outputs.shape[-1]
-    centres = (torch.arange(grid, dtype=positions.dtype) + 0.5) * (domain_size / grid)  # [G]
+    centres = tile_centres(FeatureScales(domain_size=domain_size, grid=grid), positions.device, positions.dtype)
     xy = positions[:, :-1, :, :2]  # [B, T, K, 2]: the state each step's outputs saw
     dx = centres.view(1, 1, 1, grid, 1) - xy[..., 0, None, None]  # [B, T, K, G, 1]
     dy = centres.view(1, 1, 1, 1, grid) - xy[..., 1, None, None]  # [B, T, K, 1, G]
@@ -242,7 +248,7 @@ def lost_spheres(
     if not lost.any():
         return {"episodes": 0}
     path, goal, emitted = positions[lost, :, 0], goals[lost, 0], outputs[lost]  # [n, T+1, 3], [n, 3], [n, T, G, G]
-    outside = ((path[..., :2] < 0) | (path[..., :2] > domain_size)).any(dim=-1)  # [n, T+1]
+    outside = outside_table(path, domain_size)  # [n, T+1]
     exit_step = outside.int().argmax(dim=1)  # [n]
     before = torch.arange(path.shape[1])[None] < exit_step[:, None]  # [n, T+1]
     near = (path - goal[:, None]).norm(dim=-1) < WITHIN
