@@ -15,7 +15,7 @@ import math
 import torch
 from torch import nn
 
-from models.features import MAPS_PER_SPHERE, FeatureScales, observation_maps
+from models.features import MAPS_PER_SPHERE, FeatureScales, observation_maps, reach_gate
 
 
 @dataclasses.dataclass(frozen=True)
@@ -29,6 +29,10 @@ class ControllerConfig:
     dropout: float = 0.1  # dropout on the hidden state in training, for generalisation to longer episodes
     residual_scale: float = 0.1  # step size of the hidden update h <- h + s * (tanh(head) - h)
     norm_groups: int = 4  # GroupNorm groups (per-sample normalisation; training batches are small)
+    # > 0: every output is multiplied by features.reach_gate, off on the tiles farther than this from every
+    # sphere (domain units), so that a policy cannot spend fluid far from the spheres; 0: no gate
+    emitter_reach: float = 0.0
+    emitter_reach_ramp: float = 10.0  # width of the gate's linear ramp from on to off (domain units)
     scales: FeatureScales = dataclasses.field(default_factory=FeatureScales)  # observation geometry/scales
 
     def __post_init__(self) -> None:
@@ -39,6 +43,8 @@ class ControllerConfig:
             (self.depth >= 0, "depth must be >= 0"),
             (0.0 <= self.dropout < 1.0, "dropout must be in [0, 1)"),
             (0.0 < self.residual_scale <= 1.0, "residual_scale must be in (0, 1]"),
+            (self.emitter_reach >= 0.0, "emitter_reach must be >= 0 (0: no gate)"),
+            (self.emitter_reach_ramp > 0.0, "emitter_reach_ramp must be > 0"),
             (
                 self.norm_groups >= 1 and self.feature_channels % self.norm_groups == 0,
                 "feature_channels must be a multiple of norm_groups",
@@ -129,6 +135,9 @@ class RecurrentConvController(nn.Module):
             x = block(x)
         x = torch.relu(self.out_norm(x))
         outputs = torch.sigmoid(self.emitter_head(x)).squeeze(1)  # [B, G, G]
+        if c.emitter_reach > 0:
+            positions = positions.to(param.device, param.dtype)
+            outputs = outputs * reach_gate(positions, c.scales, c.emitter_reach, c.emitter_reach_ramp)
         # Scaled residual update towards a bounded target: |h| stays <= 1 however long the episode runs.
         h = h + c.residual_scale * (torch.tanh(self.hidden_head(x)) - h)  # [B, M_h, G, G]
         return outputs, h

@@ -24,7 +24,7 @@ from tqdm import tqdm  # noqa: E402
 
 import sim  # noqa: E402
 from models import metrics  # noqa: E402
-from models.pretrained import load_pretrained, sim_mismatch  # noqa: E402
+from models.pretrained import load_pretrained, sim_mismatch, with_emitter_reach  # noqa: E402
 from models.symmetry import SymmetrisedPolicy, task_symmetries  # noqa: E402
 from models.tasks import get_task, sample_episodes  # noqa: E402
 
@@ -138,6 +138,8 @@ def main(
     progress: bool = True,
     symmetrise: bool = False,
     min_goal_height: float | None = None,
+    emitter_reach: float | None = None,
+    emitter_reach_ramp: float | None = None,
 ) -> dict:
     """Evaluate a policy on a task and write results/<task>/metrics.json and figures.
 
@@ -157,6 +159,9 @@ def main(
         symmetrise: average the policy over the task's symmetries (models.symmetry).
         min_goal_height: keep only the seeded episodes whose every goal is at least this high (a quick screen
             of the goals where keep fails, with the same episodes as the full evaluation); None: all.
+        emitter_reach: evaluate the policy with its outputs switched off beyond this distance from every sphere
+            (models.features.reach_gate; 0: no gate); None: the policy's own setting.
+        emitter_reach_ramp: the gate's ramp width; None: the policy's own.
     """
     spec = get_task(task)
     torch.set_num_threads(threads)
@@ -166,6 +171,7 @@ def main(
             f"policy '{policy or spec.policy}' controls {net.config.num_spheres} sphere(s), task "
             f"'{task}' has {spec.eval.num_spheres}"
         )
+    net = with_emitter_reach(net, emitter_reach, emitter_reach_ramp)
     if symmetrise:
         if isinstance(net, SymmetrisedPolicy):
             raise ValueError(f"policy '{policy or spec.policy}' is averaged over its symmetries already")
@@ -203,6 +209,7 @@ def main(
         "resolution": resolution,
         "seed": seed,
         "min_goal_height": min_goal_height,
+        "emitter_reach": [net.config.emitter_reach, net.config.emitter_reach_ramp],
         "wall_seconds": round(time.monotonic() - began, 1),
         "sim_mismatch": mismatch,
         f"steps_{steps}": metrics.summarise(positions[:, : steps + 1], goals, outputs[:, :steps], spec.kind),

@@ -69,6 +69,20 @@ def tile_centres(scales: FeatureScales, device, dtype) -> torch.Tensor:
     return (torch.arange(scales.grid, device=device, dtype=dtype) + 0.5) * scales.tile
 
 
+def reach_gate(positions: torch.Tensor, scales: FeatureScales, reach: float, ramp: float) -> torch.Tensor:
+    """[B, G, G] in [0, 1]: 1 on the emitter tiles whose centre lies within `reach` (horizontally, domain units)
+    of some sphere's centre, 0 beyond reach + ramp / 2, a linear ramp `ramp` wide between.
+
+    positions: [B, K, 3]. Multiplying a policy's outputs by it switches off the emitters far from every sphere,
+    which carry most of what a policy emits (models.metrics.volume_share_by_tile_distance).
+    """
+    centres = tile_centres(scales, positions.device, positions.dtype)  # [G]
+    dx = centres[:, None] - positions[..., 0, None, None]  # [B, K, G, 1]
+    dy = centres[None, :] - positions[..., 1, None, None]  # [B, K, 1, G]
+    nearest = torch.sqrt(dx**2 + dy**2 + 1e-9).amin(dim=1)  # [B, G, G]
+    return torch.clamp((reach - nearest) / ramp + 0.5, 0.0, 1.0)
+
+
 def observation_maps(
     positions: torch.Tensor, velocities: torch.Tensor, goals: torch.Tensor, scales: FeatureScales
 ) -> torch.Tensor:

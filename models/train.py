@@ -262,7 +262,7 @@ def _training_log(run_dir: pathlib.Path, start_iteration: int):
 # only their size changes (a larger velocity_horizon amplifies the velocity maps, say).
 OBSERVATION_GAINS = ("length_scale", "speed_scale", "velocity_horizon")
 # Controller fields no weight depends on, which a fine-tune may change as well.
-WEIGHTLESS_FIELDS = ("dropout",)
+WEIGHTLESS_FIELDS = ("dropout", "emitter_reach", "emitter_reach_ramp")
 
 
 def _with_changeable_fields(source: ControllerConfig, target: ControllerConfig) -> ControllerConfig:

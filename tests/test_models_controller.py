@@ -4,6 +4,7 @@ import pytest
 import torch
 
 from models import ControllerConfig, RecurrentConvController
+from models.features import reach_gate
 
 
 def make(spheres=1, **kw):
@@ -63,6 +64,21 @@ def test_gradients_reach_the_inputs_and_every_parameter():
     (outputs.sum() + h.sum()).backward()
     assert x.grad.abs().sum() > 0
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in policy.parameters())
+
+
+def test_emitter_reach_switches_off_the_tiles_far_from_every_sphere():
+    x, v, g = inputs(3, 2)
+    free, gated = make(2).eval(), make(2, emitter_reach=20.0, emitter_reach_ramp=10.0).eval()
+    h = free.initial_hidden(3)
+    u_free, h_free = free(x, v, g, h)
+    u_gated, h_gated = gated(x, v, g, h)
+    gate = reach_gate(x, gated.config.scales, 20.0, 10.0)
+    assert torch.allclose(u_gated, u_free * gate) and torch.equal(h_gated, h_free)
+    assert (u_gated[gate == 0] == 0).all() and (gate == 0).any() and (gate == 1).any()
+    with pytest.raises(ValueError, match="emitter_reach must be >= 0"):
+        ControllerConfig(emitter_reach=-1.0)
+    with pytest.raises(ValueError, match="emitter_reach_ramp must be > 0"):
+        ControllerConfig(emitter_reach_ramp=0.0)
 
 
 def test_wrong_shapes_are_value_errors():

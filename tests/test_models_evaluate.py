@@ -91,3 +91,12 @@ def test_min_goal_height_keeps_the_seeded_episodes_with_high_goals(policy_dir, t
     assert result["steps_10"]["episodes"] == expected < 6 and result["min_goal_height"] == height
     with pytest.raises(ValueError, match="every goal at z >= 51"):
         run(policy_dir, tmp_path / "none", task="keep", long_steps=0, min_goal_height=51.0)
+
+
+def test_emitter_reach_gates_the_evaluated_policy(policy_dir, tmp_path):
+    plain = run(policy_dir, tmp_path / "plain", long_steps=0)
+    gated = run(policy_dir, tmp_path / "gated", long_steps=0, emitter_reach=15.0, emitter_reach_ramp=10.0)
+    assert plain["emitter_reach"] == [0.0, 10.0] and gated["emitter_reach"] == [15.0, 10.0]
+    assert gated["steps_10"]["emitted_volume_mean"] < 0.5 * plain["steps_10"]["emitted_volume_mean"]
+    with pytest.raises(ValueError, match="emitter_reach must be >= 0"):
+        run(policy_dir, tmp_path / "bad", long_steps=0, emitter_reach=-5.0)

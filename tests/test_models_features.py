@@ -3,7 +3,7 @@ import math
 import pytest
 import torch
 
-from models.features import MAPS_PER_SPHERE, FeatureScales, footprint_mask, observation_maps
+from models.features import MAPS_PER_SPHERE, FeatureScales, footprint_mask, observation_maps, reach_gate
 
 SCALES = FeatureScales()
 VELOCITY_MAP = 2  # channel of the xy velocity map within a sphere's seven
@@ -84,3 +84,24 @@ def test_bad_input_is_a_value_error():
         observation_maps(x, x, torch.tensor([[[float("nan"), 50.0, 30.0]]]), SCALES)
     with pytest.raises(ValueError, match="shape"):
         observation_maps(x, x, torch.zeros(1, 2, 3), SCALES)
+
+
+def test_reach_gate_is_on_near_the_nearest_sphere_and_off_beyond_reach():
+    # Tile centres are 6.25 + 12.5 i; reach 20, ramp 10: on within 15 of a sphere, off beyond 25.
+    positions = torch.tensor([[[6.25, 6.25, 10.0], [93.75, 50.0, 30.0]]], dtype=torch.float64)
+    gate = reach_gate(positions, SCALES, reach=20.0, ramp=10.0)[0]
+    assert gate.shape == (8, 8) and gate.min() >= 0 and gate.max() <= 1
+    assert gate[0, 0] == 1 and gate[1, 0] == 1  # 0 and 12.5 from sphere 1
+    assert gate[7, 3] == 1 and gate[6, 4] == 1  # 6.25 and 14.0 from sphere 2
+    assert gate[1, 1] == pytest.approx((20.0 - math.hypot(12.5, 12.5)) / 10.0 + 0.5)  # on the ramp
+    assert gate[2, 0] == 0 and gate[5, 4] == 0 and gate[3, 3] == 0  # 25, 25.8 and farther from both
+    alone = [reach_gate(positions[:, [k]], SCALES, reach=20.0, ramp=10.0)[0] for k in range(2)]
+    assert torch.equal(torch.maximum(*alone), gate)  # the nearest sphere decides
+
+
+def test_reach_gate_is_differentiable_on_its_ramp():
+    position = torch.tensor([[[6.25, 50.0, 20.0]]], dtype=torch.float64, requires_grad=True)
+    gate = reach_gate(position, SCALES, reach=12.5, ramp=10.0)[0]
+    assert gate[1, 3].item() == pytest.approx((12.5 - math.hypot(12.5, 6.25)) / 10.0 + 0.5)
+    gate[1, 3].backward()
+    assert position.grad[0, 0, 0] > 0 and position.grad[0, 0, 1] < 0  # towards tile (1, 3) opens it

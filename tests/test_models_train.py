@@ -235,12 +235,12 @@ def test_symmetrise_trains_and_exports_the_policy_averaged_over_the_task_symmetr
     assert losses[1] != pytest.approx(losses[0], rel=1e-4)  # the plain controller's would differ
 
 
-def test_init_from_carries_the_weights_over_a_changed_observation_gain_and_dropout(tmp_path):
+def test_init_from_carries_the_weights_over_a_changed_observation_gain_dropout_and_reach(tmp_path):
     torch.manual_seed(5)
     source = RecurrentConvController(ControllerConfig())
     pretrained.save_policy(source, tmp_path / "source")
     tiny = {**TINY, "init_from": str(tmp_path / "source"), "lr": 0.0, "iterations": 1}
-    rescaled = ControllerConfig(scales=FeatureScales(velocity_horizon=15.0), dropout=0.0)
+    rescaled = ControllerConfig(scales=FeatureScales(velocity_horizon=15.0), dropout=0.0, emitter_reach=20.0)
     train.main("move", train.TrainConfig(run_dir=str(tmp_path / "rescaled"), controller=rescaled, **tiny))
     weights = torch.load(tmp_path / "rescaled" / "checkpoint.pt", weights_only=True)["policy"]
     assert all(torch.equal(weights[k], v) for k, v in source.state_dict().items())
