@@ -23,6 +23,7 @@ COMMANDS = {
     "train-log": ("models.training_log", "summarise a training run: cost and learning curve"),
     "bench-policy": ("models.bench", "benchmark the controller's cost at several sizes"),
     "symmetrise": ("models.symmetry", "save a policy averaged over its task's symmetries as a new pretrained one"),
+    "reach": ("models.reach", "save a policy with its emitters gated off far from the spheres as a new one"),
     "average": ("models.average", "save the weight average of fine-tunes of one policy as a new pretrained one"),
     "open-loop": ("models.open_loop", "optimise emitter outputs of evaluation episodes directly (a bound)"),
 }

@@ -24,7 +24,8 @@ from tqdm import tqdm  # noqa: E402
 
 import sim  # noqa: E402
 from models import metrics  # noqa: E402
-from models.pretrained import load_pretrained, sim_mismatch, with_emitter_reach  # noqa: E402
+from models.pretrained import load_pretrained, sim_mismatch  # noqa: E402
+from models.reach import with_emitter_reach  # noqa: E402
 from models.symmetry import SymmetrisedPolicy, task_symmetries  # noqa: E402
 from models.tasks import get_task, sample_episodes  # noqa: E402
 

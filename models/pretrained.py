@@ -97,18 +97,6 @@ def load_policy(directory: str | pathlib.Path, device="cpu") -> RecurrentConvCon
     return policy
 
 
-def with_emitter_reach(
-    policy: RecurrentConvController | SymmetrisedPolicy, reach: float | None = None, ramp: float | None = None
-) -> RecurrentConvController | SymmetrisedPolicy:
-    """The policy, same weights, with its outputs gated at `reach` / `ramp` (ControllerConfig.emitter_reach,
-    .emitter_reach_ramp; None keeps the policy's own, reach 0 removes the gate). Changes `policy` in place."""
-    inner = policy.policy if isinstance(policy, SymmetrisedPolicy) else policy
-    changes = {k: v for k, v in (("emitter_reach", reach), ("emitter_reach_ramp", ramp)) if v is not None}
-    inner.config = dataclasses.replace(inner.config, **changes)  # validated by ControllerConfig
-    policy.config = inner.config
-    return policy
-
-
 # Fields that may differ between the simulator a policy was trained in and one it drives.
 SIM_FIELDS_FREE = ("resolution", "smoke", "smoke_gradients")
 

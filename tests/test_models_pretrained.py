@@ -6,8 +6,7 @@ import torch
 
 import models
 import sim
-from models.pretrained import CONFIG_FILE, PRETRAINED_DIR, WEIGHTS_FILE, available, sim_mismatch, with_emitter_reach
-from models.symmetry import SymmetrisedPolicy, task_symmetries
+from models.pretrained import CONFIG_FILE, PRETRAINED_DIR, WEIGHTS_FILE, available, sim_mismatch
 
 
 @pytest.fixture
@@ -79,14 +78,3 @@ def test_sim_mismatch_ignores_resolution_only():
     assert sim_mismatch(trained, sim.SimConfig(resolution=32, smoke=False)) == {}
     assert sim_mismatch({**trained, "gravity": 0.05}, sim.SimConfig()) == {"gravity": (0.05, 0.03)}
     assert sim_mismatch(None, sim.SimConfig()) == {}
-
-
-def test_with_emitter_reach_keeps_the_weights_and_survives_a_round_trip(saved, tmp_path):
-    policy, path = saved
-    gated = with_emitter_reach(models.load_pretrained(str(path)), reach=20.0)
-    assert gated.config == dataclasses.replace(policy.config, emitter_reach=20.0)
-    averaged = with_emitter_reach(SymmetrisedPolicy(models.load_pretrained(str(path)), task_symmetries(1)), 20.0, 5.0)
-    assert averaged.config.emitter_reach_ramp == 5.0 and averaged.policy.config is averaged.config
-    models.save_policy(gated, tmp_path / "gated")
-    assert models.load_pretrained(str(tmp_path / "gated")).config == gated.config
-    assert with_emitter_reach(gated, reach=0.0).config == policy.config  # reach 0: no gate again
