@@ -44,10 +44,16 @@ def frontier(results_dir: pathlib.Path = RESULTS_DIR, steps: int = 600) -> list[
         summary = result.get(f"steps_{steps}")
         if result.get("task") != "energy" or summary is None or result.get("min_goal_height") is not None:
             continue
+        if result.get("seed") != move.get("seed"):  # other episodes than move's: no like-for-like ratio
+            continue
         cut, ratio = against_move(summary, move_summary)
+        policy = result["policy"]
+        reach, ramp = result.get("emitter_reach") or (0.0, 0.0)  # absent from metrics written before it existed
+        if reach > 0:
+            policy = f"{policy} (reach {reach:g}, ramp {ramp:g})"
         rows.append(
             {
-                "policy": result["policy"],
+                "policy": policy,
                 "folder": str(path.parent.relative_to(results_dir)),
                 "volume": summary["emitted_volume_mean"],
                 "mean_distance": summary["final_distance"]["mean"],

@@ -5,10 +5,10 @@ table (resting, z = radius), at the goal, or in the air, at rest or moving. The 
 episode, unobserved, of random horizontal direction and magnitude up to a fraction of the max emitter speed.
 
 move and move_wind are served by one policy ("move"), trained on the union of the keep and move scenarios (GENERAL);
-keep and keep_wind by "keep", a specialist trained on keep episodes only (KEEP); energy by "energy", fine-tuned
-from a move policy with a growing beta; two_objects by its own policy. Each shipped policy is averaged over its
-task's symmetries (models.symmetry); the README's Training section gives every one's lineage and commands, its
-Results section why each was chosen.
+keep and keep_wind by "keep", a specialist trained on keep episodes only (KEEP); energy by "energy", the move
+policy with its emitters gated off far from the sphere (models.reach); two_objects by its own policy. Each shipped
+policy is averaged over its task's symmetries (models.symmetry); the README's Training section gives every one's
+lineage and commands, its Results section why each was chosen.
 """
 
 from __future__ import annotations

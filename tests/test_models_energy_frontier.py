@@ -10,7 +10,7 @@ from models import energy_frontier
 def _write(folder, task, volume, mean, policy="p", **extra):
     folder.mkdir(parents=True)
     summary = {"emitted_volume_mean": volume, "final_distance": {"mean": mean}, "off_table_final": 0.1}
-    result = {"task": task, "policy": policy, "steps_600": summary, **extra}
+    result = {"task": task, "policy": policy, "seed": 1, "steps_600": summary, **extra}
     (folder / "metrics.json").write_text(json.dumps(result))
 
 
@@ -22,10 +22,17 @@ def test_frontier_gathers_energy_evaluations_and_judges_the_target(tmp_path):
     _write(tmp_path / "close" / "energy", "energy", volume=0.30, mean=4.4, policy="close")  # cut 25%: not
     _write(tmp_path / "close" / "keep", "keep", volume=0.05, mean=1.0)  # another task: left out
     _write(tmp_path / "high" / "energy", "energy", volume=0.1, mean=9.0, min_goal_height=40.0)  # a subset: left out
+    _write(tmp_path / "other" / "energy", "energy", volume=0.1, mean=4.0, seed=2)  # other episodes: left out
+    _write(tmp_path / "gated" / "energy", "energy", volume=0.35, mean=4.0, policy="move", emitter_reach=[25.0, 50.0])
 
     rows = energy_frontier.frontier(tmp_path)
-    assert [(row["folder"], row["met"]) for row in rows] == [("close/energy", False), ("energy", True)]
-    assert rows[1]["cut"] == pytest.approx(0.75) and rows[1]["ratio"] == pytest.approx(1.4)
+    assert [(row["folder"], row["met"]) for row in rows] == [
+        ("gated/energy", False),
+        ("close/energy", False),
+        ("energy", True),
+    ]
+    assert rows[0]["policy"] == "move (reach 25, ramp 50)"
+    assert rows[2]["cut"] == pytest.approx(0.75) and rows[2]["ratio"] == pytest.approx(1.4)
     assert "| shipped | energy | 0.100 | 75.0% | 5.6 | 1.40x | 10% | met |" in energy_frontier.markdown(rows)
 
     energy_frontier.main(tmp_path)

@@ -57,3 +57,10 @@ def test_corrupt_metrics_file_is_a_clear_error(tmp_path):
     (tmp_path / "move" / "metrics.json").write_text("{not json")
     with pytest.raises(ValueError, match="move/metrics.json is not valid JSON"):
         results_table.table(tmp_path)
+
+
+def test_a_gated_policy_says_where_its_emitters_are_off(tmp_path):
+    _write(tmp_path, "energy", _summary(3.0), iterations=45, init_from="move_bptt240")
+    path = tmp_path / "energy" / "metrics.json"
+    path.write_text(json.dumps({**json.loads(path.read_text()), "emitter_reach": [25.0, 50.0]}))
+    assert "(45 after move_bptt240; emitters gated off beyond 50 units of the sphere)" in results_table.table(tmp_path)
