@@ -29,8 +29,8 @@ class ControllerConfig:
     dropout: float = 0.1  # dropout on the hidden state in training, for generalisation to longer episodes
     residual_scale: float = 0.1  # step size of the hidden update h <- h + s * (tanh(head) - h)
     norm_groups: int = 4  # GroupNorm groups (per-sample normalisation; training batches are small)
-    # > 0: every output is multiplied by features.reach_gate, off on the tiles farther than this from every
-    # sphere (domain units), so that a policy cannot spend fluid far from the spheres; 0: no gate
+    # > 0: every output is multiplied by features.reach_gate, one half on the tiles this far from the nearest
+    # sphere (domain units) and off beyond, so that a policy cannot spend fluid far from the spheres; 0: no gate
     emitter_reach: float = 0.0
     emitter_reach_ramp: float = 10.0  # width of the gate's linear ramp from on to off (domain units)
     scales: FeatureScales = dataclasses.field(default_factory=FeatureScales)  # observation geometry/scales

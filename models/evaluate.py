@@ -160,8 +160,8 @@ def main(
         symmetrise: average the policy over the task's symmetries (models.symmetry).
         min_goal_height: keep only the seeded episodes whose every goal is at least this high (a quick screen
             of the goals where keep fails, with the same episodes as the full evaluation); None: all.
-        emitter_reach: evaluate the policy with its outputs switched off beyond this distance from every sphere
-            (models.features.reach_gate; 0: no gate); None: the policy's own setting.
+        emitter_reach: evaluate the policy with its outputs gated at this distance from the nearest sphere
+            (models.features.reach_gate: on nearer, off farther; 0: no gate); None: the policy's own setting.
         emitter_reach_ramp: the gate's ramp width; None: the policy's own.
     """
     spec = get_task(task)

@@ -70,8 +70,8 @@ def tile_centres(scales: FeatureScales, device, dtype) -> torch.Tensor:
 
 
 def reach_gate(positions: torch.Tensor, scales: FeatureScales, reach: float, ramp: float) -> torch.Tensor:
-    """[B, G, G] in [0, 1]: 1 on the emitter tiles whose centre lies within `reach` (horizontally, domain units)
-    of some sphere's centre, 0 beyond reach + ramp / 2, a linear ramp `ramp` wide between.
+    """[B, G, G] in [0, 1] by each emitter tile's horizontal distance d to the nearest sphere centre (domain units):
+    1 for d <= reach - ramp / 2, 0 for d >= reach + ramp / 2, linear between (one half at d = reach).
 
     positions: [B, K, 3]. Multiplying a policy's outputs by it switches off the emitters far from every sphere,
     which carry most of what a policy emits (models.metrics.volume_share_by_tile_distance).
