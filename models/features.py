@@ -69,6 +69,18 @@ def tile_centres(scales: FeatureScales, device, dtype) -> torch.Tensor:
     return (torch.arange(scales.grid, device=device, dtype=dtype) + 0.5) * scales.tile
 
 
+def nearest_sphere_distance(positions: torch.Tensor, scales: FeatureScales) -> torch.Tensor:
+    """[..., G, G]: horizontal distance (domain units) from each tile centre to the nearest sphere centre.
+
+    positions: [..., K, 2 or 3] (only x and y are read).
+    """
+    centres = tile_centres(scales, positions.device, positions.dtype)  # [G]
+    dx = centres[:, None] - positions[..., 0, None, None]  # [..., K, G, 1]
+    dy = centres[None, :] - positions[..., 1, None, None]  # [..., K, 1, G]
+    # The 1e-9 keeps the gradient finite for a sphere right above a tile centre.
+    return torch.sqrt(dx**2 + dy**2 + 1e-9).amin(dim=-3)
+
+
 def reach_gate(positions: torch.Tensor, scales: FeatureScales, reach: float, ramp: float) -> torch.Tensor:
     """[B, G, G] in [0, 1] by each emitter tile's horizontal distance d to the nearest sphere centre (domain units):
     1 for d <= reach - ramp / 2, 0 for d >= reach + ramp / 2, linear between (one half at d = reach).
@@ -76,11 +88,7 @@ def reach_gate(positions: torch.Tensor, scales: FeatureScales, reach: float, ram
     positions: [B, K, 3]. Multiplying a policy's outputs by it switches off the emitters far from every sphere,
     which carry most of what a policy emits (models.metrics.volume_share_by_tile_distance).
     """
-    centres = tile_centres(scales, positions.device, positions.dtype)  # [G]
-    dx = centres[:, None] - positions[..., 0, None, None]  # [B, K, G, 1]
-    dy = centres[None, :] - positions[..., 1, None, None]  # [B, K, 1, G]
-    nearest = torch.sqrt(dx**2 + dy**2 + 1e-9).amin(dim=1)  # [B, G, G]
-    return torch.clamp((reach - nearest) / ramp + 0.5, 0.0, 1.0)
+    return torch.clamp((reach - nearest_sphere_distance(positions, scales)) / ramp + 0.5, 0.0, 1.0)
 
 
 def observation_maps(

@@ -10,7 +10,7 @@ import math
 
 import torch
 
-from models.features import FeatureScales, tile_centres
+from models.features import FeatureScales, nearest_sphere_distance
 from models.tasks import GOAL_HIGH, GOAL_LOW
 
 WITHIN = 5.0  # domain units: the paper's tolerance
@@ -127,12 +127,8 @@ def volume_share_by_tile_distance(
     distance (units) to the nearest sphere, at the state the outputs were computed from. Keyed "0-10", ...,
     "30+" for the default edges. A policy that holds a sphere with the jets beneath it has most of its volume in
     the first bands; one that keeps every emitter half on, in the last, where most tiles are."""
-    grid = outputs.shape[-1]
-    centres = tile_centres(FeatureScales(domain_size=domain_size, grid=grid), positions.device, positions.dtype)
-    xy = positions[:, :-1, :, :2]  # [B, T, K, 2]: the state each step's outputs saw
-    dx = centres.view(1, 1, 1, grid, 1) - xy[..., 0, None, None]  # [B, T, K, G, 1]
-    dy = centres.view(1, 1, 1, 1, grid) - xy[..., 1, None, None]  # [B, T, K, 1, G]
-    nearest = (dx**2 + dy**2).sqrt().amin(dim=2)  # [B, T, G, G]
+    scales = FeatureScales(domain_size=domain_size, grid=outputs.shape[-1])
+    nearest = nearest_sphere_distance(positions[:, :-1], scales)  # [B, T, G, G]: at the state the outputs saw
     bounds = (0.0, *edges, math.inf)
     total = outputs.sum().clamp_min(1e-12)
     return {

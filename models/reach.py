@@ -28,7 +28,6 @@ def with_emitter_reach(
     inner = policy.policy if isinstance(policy, SymmetrisedPolicy) else policy
     changes = {k: v for k, v in (("emitter_reach", reach), ("emitter_reach_ramp", ramp)) if v is not None}
     inner.config = dataclasses.replace(inner.config, **changes)  # validated by ControllerConfig
-    policy.config = inner.config
     return policy
 
 

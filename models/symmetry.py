@@ -93,8 +93,12 @@ class SymmetrisedPolicy(nn.Module):
                 raise ValueError(f"symmetry {s} does not relabel the policy's {spheres} sphere(s)")
         self.policy = policy
         self.symmetries = list(symmetries)
-        self.config = policy.config
         self.training_info = getattr(policy, "training_info", {})
+
+    @property
+    def config(self):
+        """The wrapped controller's ControllerConfig (one object: changing the controller's changes this)."""
+        return self.policy.config
 
     def initial_hidden(self, batch_size: int, device=None, dtype=None) -> torch.Tensor:
         return self.policy.initial_hidden(len(self.symmetries) * batch_size, device=device, dtype=dtype)
