@@ -21,7 +21,9 @@ brief, and the squared distance alone weighs such an excursion little against a 
 `--stillness` adds (sigma / N) * sum_k max(1 - |x_k - g| / R, 0) * |v_k|^2 per sphere, R = `--stillness-radius`
 (not in the paper; 0 by default): near its goal a sphere should stop, and the slow wandering of an arrived
 sphere, not its way there, makes most of the shipped move's path excess (README, Results); the weight fades
-to 0 at R so that the way to the goal is not slowed.
+to 0 at R so that the way to the goal is not slowed. `--stillness-norm absolute` weighs |v_k| instead of
+|v_k|^2 (the path length itself, per unit time): the square's gradient vanishes with the speed, so it hardly
+sees an arrived sphere's slow drift (a few units over hundreds of steps), which is what the path excess counts.
 `--recompute-physics` stores only each backpropagated step's input state and reruns the simulator step in the
 backward pass (activation checkpointing): longer windows and batches fit in memory for one more simulator
 forward per backpropagated step.
@@ -78,6 +80,7 @@ class TrainConfig:
     excursion_radius: float = 3.0  # distance from the goal, units, beyond which the excursion term counts
     stillness: float = 0.0  # weight sigma of (1/N) sum_k max(1 - |x_k - g| / stillness_radius, 0) |v_k|^2
     stillness_radius: float = 10.0  # distance from the goal, units, within which the stillness term counts
+    stillness_norm: Literal["squared", "absolute"] = "squared"  # weigh |v_k|^2, or |v_k| (the path length)
     episodes: str = "train"  # "train": the task's training mix of starts and winds; "eval": its evaluated
     high_goal_share: float | None = None  # share of episodes with goal z in the upper half; None: the task's (0)
     symmetrise: bool = False  # train the policy averaged over the task's symmetries (models.symmetry), as shipped
@@ -124,7 +127,7 @@ def _episode_loss(policy, world: sim.World, scenario: Scenario, cfg: TrainConfig
     change = torch.zeros_like(path)  # sum_k |u_k - u_{k-1}|^2, [B]
     change_mean = torch.zeros_like(path)  # sum_k mean(|u_k - u_{k-1}|), [B]
     excursion = torch.zeros_like(path)  # sum_k max(|x_k - g| - r, 0)^2, [B]
-    motion = torch.zeros_like(path)  # sum_k max(1 - |x_k - g| / R, 0) |v_k|^2, [B]
+    motion = torch.zeros_like(path)  # sum_k max(1 - |x_k - g| / R, 0) |v_k|^2 or |v_k| (cfg.stillness_norm), [B]
     changes = 0  # terms in those sums: one fewer than the window's steps without a warm-up
     for _ in range(window):
         outputs, h = policy(state.positions, state.velocities, goals, h)  # [B, G, G]
@@ -137,7 +140,9 @@ def _episode_loss(policy, world: sim.World, scenario: Scenario, cfg: TrainConfig
             excursion = excursion + (beyond**2).sum(dim=1)
         if cfg.stillness > 0:
             nearness = torch.relu(1.0 - squared.clamp_min(1e-12).sqrt() / cfg.stillness_radius)  # [B, K]
-            motion = motion + (nearness * (state.velocities**2).sum(dim=-1)).sum(dim=1)
+            speed_squared = (state.velocities**2).sum(dim=-1)  # [B, K]
+            speed = speed_squared if cfg.stillness_norm == "squared" else speed_squared.clamp_min(1e-12).sqrt()
+            motion = motion + (nearness * speed).sum(dim=1)
         energy = energy + (outputs**2 if cfg.energy_norm == "squared" else outputs).sum(dim=(1, 2))
         volume = volume + outputs.detach().mean(dim=(1, 2))
         if previous is not None:
@@ -295,6 +300,8 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
         raise ValueError("need 1 <= backprop_steps <= min_steps <= max_steps")
     if cfg.energy_norm not in ("squared", "absolute"):
         raise ValueError(f"energy_norm must be 'squared' or 'absolute', got '{cfg.energy_norm}'")
+    if cfg.stillness_norm not in ("squared", "absolute"):
+        raise ValueError(f"stillness_norm must be 'squared' or 'absolute', got '{cfg.stillness_norm}'")
     if not cfg.smoothness >= 0:
         raise ValueError(f"smoothness must be >= 0, got {cfg.smoothness}")
     if not (cfg.excursion >= 0 and cfg.excursion_radius >= 0):
@@ -421,6 +428,7 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
                             "smoothness": cfg.smoothness,
                             "excursion": [cfg.excursion, cfg.excursion_radius],
                             "stillness": [cfg.stillness, cfg.stillness_radius],
+                            "stillness_norm": cfg.stillness_norm,
                             "lr": cfg.lr,
                             "lr_final": cfg.lr_final,
                             "init_from": init_from,

@@ -194,6 +194,19 @@ def test_stillness_penalises_motion_only_near_the_goal():
         train.main("move", train.TrainConfig(stillness_radius=0.0, **TINY))
 
 
+def test_absolute_stillness_weighs_the_speed_not_its_square():
+    def added(weight, norm):
+        return _shaped_loss("keep", stillness=weight, stillness_norm=norm) - _shaped_loss("keep", stillness=0.0)
+
+    squared, absolute = added(1.0, "squared"), added(1.0, "absolute")
+    assert absolute > 0 and squared > 0
+    # the falling spheres are slower than 1 unit per time early on, so |v| outweighs |v|^2 there
+    assert absolute > squared
+    assert added(3.0, "absolute") == pytest.approx(3 * absolute, rel=1e-4)
+    with pytest.raises(ValueError, match="stillness_norm must be 'squared' or 'absolute'"):
+        train.main("move", train.TrainConfig(stillness_norm="cubic", **TINY))
+
+
 def test_high_goal_share_overrides_the_task_mix(tmp_path, monkeypatch):
     drawn = []
 
