@@ -187,6 +187,19 @@ def two_objects_failures(positions: torch.Tensor, sphere_radius: float = 10.0, t
     }
 
 
+def on_their_sides_by_start_order(positions: torch.Tensor) -> dict[str, dict]:
+    """Two objects: both on their sides, split by the start order. "crossed": sphere 1 starts right of sphere 2
+    (x1 > x2), so their ways cross; "apart": it does not. Each {"episodes": n, "share": ...} (share None if n = 0).
+    """
+    success = on_their_sides(positions)  # [B]
+    crossed = positions[:, 0, 0, 0] > positions[:, 0, 1, 0]  # [B]
+    result = {}
+    for name, chosen in (("crossed", crossed), ("apart", ~crossed)):
+        share = success[chosen].double().mean().item() if chosen.any() else None
+        result[name] = {"episodes": int(chosen.sum()), "share": share}
+    return result
+
+
 def share_by_goal_height(
     success: torch.Tensor, goals: torch.Tensor, edges: tuple[float, ...] = GOAL_HEIGHT_EDGES
 ) -> dict[str, dict]:
@@ -352,4 +365,5 @@ def summarise(positions: torch.Tensor, goals: torch.Tensor, outputs: torch.Tenso
         summary["on_their_sides"] = on_their_sides(positions).double().mean().item()
         summary["on_its_side_by_sphere"] = on_its_side(positions).double().mean(dim=0).tolist()
         summary["failures"] = two_objects_failures(positions)
+        summary["on_their_sides_by_start_order"] = on_their_sides_by_start_order(positions)
     return summary
