@@ -39,6 +39,7 @@ class Scenario:
     wind_fraction: float = 0.0  # largest wind as a fraction of max_emitter_speed (0.2: the paper's 20%)
     wind_share: float = 1.0  # share of episodes with wind (the others have none)
     high_goal_share: float = 0.0  # share of episodes whose goal z is drawn from the upper half of the range only
+    crossed_share: float | None = None  # two spheres: share starting crossed (x1 > x2); None: as drawn (~half)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -136,6 +137,8 @@ def sample_episodes(
     b, k = batch_size, scenario.num_spheres
     if not 0.0 <= scenario.high_goal_share <= 1.0:
         raise ValueError(f"high_goal_share must be in [0, 1], got {scenario.high_goal_share}")
+    if scenario.crossed_share is not None and not (k == 2 and 0.0 <= scenario.crossed_share <= 1.0):
+        raise ValueError(f"crossed_share needs two spheres and a share in [0, 1], got {scenario.crossed_share} for {k}")
     if scenario.fixed_goals is not None:
         if len(scenario.fixed_goals) != k:
             raise ValueError(f"scenario has {k} spheres but {len(scenario.fixed_goals)} fixed goals")
@@ -173,4 +176,9 @@ def sample_episodes(
     speed = speed * (torch.rand(b, generator=generator, dtype=torch.float64) < scenario.wind_share)
     angle = _uniform((b,), 0.0, 2 * math.pi, generator)
     wind = torch.stack([speed * torch.cos(angle), speed * torch.sin(angle)], dim=-1)
+    if scenario.crossed_share is not None:  # drawn last, so the episodes are otherwise those drawn without it
+        crossed = torch.rand(b, generator=generator, dtype=torch.float64) < scenario.crossed_share
+        swap = (crossed != (positions[:, 0, 0] > positions[:, 1, 0]))[:, None, None]  # [B, 1, 1]
+        positions = torch.where(swap, positions.flip(1), positions)
+        velocities = torch.where(swap, velocities.flip(1), velocities)
     return Episodes(positions=positions, velocities=velocities, goals=goals, wind=wind)

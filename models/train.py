@@ -83,6 +83,7 @@ class TrainConfig:
     stillness_norm: Literal["squared", "absolute"] = "squared"  # weigh |v_k|^2, or |v_k| (the path length)
     episodes: str = "train"  # "train": the task's training mix of starts and winds; "eval": its evaluated
     high_goal_share: float | None = None  # share of episodes with goal z in the upper half; None: the task's (0)
+    crossed_share: float | None = None  # two objects: share of starts with sphere 1 right of sphere 2; None: ~half
     symmetrise: bool = False  # train the policy averaged over the task's symmetries (models.symmetry), as shipped
     seed: int = 0  # seeds the initial weights and every iteration's episodes
     device: str = "auto"  # "auto" (cuda if available), "cpu", "cuda", "cuda:N"
@@ -313,6 +314,8 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
     scenario = spec.train if cfg.episodes == "train" else spec.eval
     if cfg.high_goal_share is not None:
         scenario = dataclasses.replace(scenario, high_goal_share=cfg.high_goal_share)
+    if cfg.crossed_share is not None:
+        scenario = dataclasses.replace(scenario, crossed_share=cfg.crossed_share)
     if cfg.controller.num_spheres != scenario.num_spheres:
         cfg = dataclasses.replace(cfg, controller=dataclasses.replace(cfg.controller, num_spheres=scenario.num_spheres))
     rank, world_size = _distributed()
@@ -434,6 +437,7 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
                             "init_from": init_from,
                             "episode_steps": [cfg.min_steps, cfg.max_steps],
                             "high_goal_share": scenario.high_goal_share,
+                            "crossed_share": scenario.crossed_share,
                             "backprop_steps": cfg.backprop_steps,
                             "seed": cfg.seed,
                             "symmetrised_in_training": cfg.symmetrise,

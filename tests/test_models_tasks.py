@@ -56,6 +56,22 @@ def test_high_goal_share_moves_that_share_of_goals_to_the_upper_half():
         sample_episodes(dataclasses.replace(scenario, high_goal_share=1.5), 4, torch.Generator())
 
 
+def test_crossed_share_orders_that_share_of_two_sphere_starts_crossed():
+    scenario = TASKS["two_objects"].train
+    drawn = sample_episodes(scenario, 2000, torch.Generator().manual_seed(0))
+    for share in (0.0, 0.25, 1.0):
+        e = sample_episodes(dataclasses.replace(scenario, crossed_share=share), 2000, torch.Generator().manual_seed(0))
+        crossed = (e.positions[:, 0, 0] > e.positions[:, 1, 0]).double().mean().item()
+        assert abs(crossed - share) < 0.03
+        # the same starts, only which sphere stands where: same pairs, same goals and winds
+        assert torch.equal(e.positions.sort(dim=1).values, drawn.positions.sort(dim=1).values)
+        assert torch.equal(e.goals, drawn.goals) and torch.equal(e.wind, drawn.wind)
+    with pytest.raises(ValueError, match="crossed_share needs two spheres"):
+        sample_episodes(dataclasses.replace(TASKS["move"].train, crossed_share=0.5), 4, torch.Generator())
+    with pytest.raises(ValueError, match="crossed_share needs two spheres"):
+        sample_episodes(dataclasses.replace(scenario, crossed_share=2.0), 4, torch.Generator())
+
+
 def test_two_objects_fixed_goals_and_no_overlap():
     e = draw("two_objects")
     assert e.positions.shape == (400, 2, 3)

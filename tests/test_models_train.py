@@ -221,6 +221,22 @@ def test_high_goal_share_overrides_the_task_mix(tmp_path, monkeypatch):
     assert len(drawn) == 2 and (heights >= 32.5).all()  # every goal in the upper half of [15, 50]
 
 
+def test_crossed_share_overrides_the_two_objects_mix(tmp_path, monkeypatch):
+    drawn = []
+
+    def recording(scenario, *args, **kwargs):
+        episodes = sample_episodes(scenario, *args, **kwargs)
+        drawn.append(episodes.positions[:, :, 0])  # [B, 2]: the spheres' start x
+        return episodes
+
+    monkeypatch.setattr(train, "sample_episodes", recording)
+    settings = {**TINY, "iterations": 2, "batch_size": 3, "run_dir": str(tmp_path), "crossed_share": 1.0}
+    config = train.TrainConfig(**settings)
+    train.main("two_objects", config)
+    starts = torch.cat(drawn)
+    assert len(drawn) == 2 and (starts[:, 0] > starts[:, 1]).all()
+
+
 def test_symmetrise_trains_and_exports_the_policy_averaged_over_the_task_symmetries(tmp_path, monkeypatch):
     monkeypatch.setattr(pretrained, "PRETRAINED_DIR", tmp_path / "pretrained")
     config = train.TrainConfig(iterations=1, symmetrise=True, export="averaged", run_dir=str(tmp_path), **TINY)
