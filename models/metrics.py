@@ -11,7 +11,7 @@ import math
 import torch
 
 from models.features import FeatureScales, nearest_sphere_distance
-from models.tasks import GOAL_HIGH, GOAL_LOW
+from models.tasks import GOAL_HIGH, GOAL_LOW, starts_crossed
 
 WITHIN = 5.0  # domain units: the paper's tolerance
 LEFT_SIDE, RIGHT_SIDE = 15.0, 85.0  # two objects: sphere 1 must end at x <= 15, sphere 2 at x >= 85
@@ -189,10 +189,10 @@ def two_objects_failures(positions: torch.Tensor, sphere_radius: float = 10.0, t
 
 def on_their_sides_by_start_order(positions: torch.Tensor) -> dict[str, dict]:
     """Two objects: both on their sides, split by the start order. "crossed": sphere 1 starts right of sphere 2
-    (x1 > x2), so their ways cross; "apart": it does not. Each {"episodes": n, "share": ...} (share None if n = 0).
+    (models.tasks.starts_crossed); "apart": it does not. Each {"episodes": n, "share": ...} (share None if n = 0).
     """
     success = on_their_sides(positions)  # [B]
-    crossed = positions[:, 0, 0, 0] > positions[:, 0, 1, 0]  # [B]
+    crossed = starts_crossed(positions[:, 0])  # [B]
     result = {}
     for name, chosen in (("crossed", crossed), ("apart", ~crossed)):
         share = success[chosen].double().mean().item() if chosen.any() else None

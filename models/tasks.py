@@ -125,6 +125,12 @@ def _table_positions(batch, spheres, radius, domain_size, generator) -> torch.Te
     return torch.cat([xy, z], dim=-1)
 
 
+def starts_crossed(positions: torch.Tensor) -> torch.Tensor:
+    """[B] bool: two spheres at positions [B, 2, 3] stand crossed, sphere 1 right of sphere 2 (x1 > x2), so that
+    on the way to the two objects' goals (sphere 1 left, sphere 2 right) their paths cross."""
+    return positions[:, 0, 0] > positions[:, 1, 0]
+
+
 def sample_episodes(
     scenario: Scenario, batch_size: int, generator: torch.Generator, sim_cfg: sim.SimConfig | None = None
 ) -> Episodes:
@@ -178,7 +184,7 @@ def sample_episodes(
     wind = torch.stack([speed * torch.cos(angle), speed * torch.sin(angle)], dim=-1)
     if scenario.crossed_share is not None:  # drawn last, so the episodes are otherwise those drawn without it
         crossed = torch.rand(b, generator=generator, dtype=torch.float64) < scenario.crossed_share
-        swap = (crossed != (positions[:, 0, 0] > positions[:, 1, 0]))[:, None, None]  # [B, 1, 1]
+        swap = (crossed != starts_crossed(positions))[:, None, None]  # [B, 1, 1]
         positions = torch.where(swap, positions.flip(1), positions)
         velocities = torch.where(swap, velocities.flip(1), velocities)
     return Episodes(positions=positions, velocities=velocities, goals=goals, wind=wind)

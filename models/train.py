@@ -299,10 +299,9 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
     cfg = config if checkpoint is None else _resumed_config(checkpoint, config, task, checkpoint_path)
     if not cfg.min_steps <= cfg.max_steps or cfg.backprop_steps < 1 or cfg.backprop_steps > cfg.min_steps:
         raise ValueError("need 1 <= backprop_steps <= min_steps <= max_steps")
-    if cfg.energy_norm not in ("squared", "absolute"):
-        raise ValueError(f"energy_norm must be 'squared' or 'absolute', got '{cfg.energy_norm}'")
-    if cfg.stillness_norm not in ("squared", "absolute"):
-        raise ValueError(f"stillness_norm must be 'squared' or 'absolute', got '{cfg.stillness_norm}'")
+    for norm in ("energy_norm", "stillness_norm"):
+        if getattr(cfg, norm) not in ("squared", "absolute"):
+            raise ValueError(f"{norm} must be 'squared' or 'absolute', got '{getattr(cfg, norm)}'")
     if not cfg.smoothness >= 0:
         raise ValueError(f"smoothness must be >= 0, got {cfg.smoothness}")
     if not (cfg.excursion >= 0 and cfg.excursion_radius >= 0):
