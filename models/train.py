@@ -24,6 +24,10 @@ sphere, not its way there, makes most of the shipped move's path excess (README,
 to 0 at R so that the way to the goal is not slowed. `--stillness-norm absolute` weighs |v_k| instead of
 |v_k|^2 (the path length itself, per unit time): the square's gradient vanishes with the speed, so it hardly
 sees an arrived sphere's slow drift (a few units over hundreds of steps), which is what the path excess counts.
+`--kick-speed S` pushes every sphere at the start of the backpropagated window, in a random direction at a
+speed uniform in [0, S] units per time (not in the paper; 0 by default): the keep policy fails by drifting off a
+goal it has held for hundreds of steps (README, Results), but its windows mostly start with a sphere already
+held in developed plumes, so little in them teaches a recovery; after a push every window is one.
 `--recompute-physics` stores only each backpropagated step's input state and reruns the simulator step in the
 backward pass (activation checkpointing): longer windows and batches fit in memory for one more simulator
 forward per backpropagated step.
@@ -81,6 +85,7 @@ class TrainConfig:
     stillness: float = 0.0  # weight sigma of (1/N) sum_k max(1 - |x_k - g| / stillness_radius, 0) |v_k|^2
     stillness_radius: float = 10.0  # distance from the goal, units, within which the stillness term counts
     stillness_norm: Literal["squared", "absolute"] = "squared"  # weigh |v_k|^2, or |v_k| (the path length)
+    kick_speed: float = 0.0  # > 0: push each sphere at the window's start, random direction, speed in [0, this]
     episodes: str = "train"  # "train": the task's training mix of starts and winds; "eval": its evaluated
     high_goal_share: float | None = None  # share of episodes with goal z in the upper half; None: the task's (0)
     crossed_share: float | None = None  # two objects: share of starts with sphere 1 right of sphere 2; None: ~half
@@ -120,6 +125,8 @@ def _episode_loss(policy, world: sim.World, scenario: Scenario, cfg: TrainConfig
             previous, h = policy(state.positions, state.velocities, goals, h)
             state = world.step(state, previous)
     state, h = state.detach(), h.detach()
+    if cfg.kick_speed > 0:
+        state = kicked(state, cfg.kick_speed, generator)
 
     window = min(cfg.backprop_steps, steps)
     path = torch.zeros(cfg.batch_size, device=device, dtype=dtype)  # sum_k |x_k - g|^2, [B]
@@ -156,6 +163,15 @@ def _episode_loss(policy, world: sim.World, scenario: Scenario, cfg: TrainConfig
     shaping = cfg.excursion * excursion + cfg.stillness * motion
     loss = (final + (path + shaping) / window + beta * energy + cfg.smoothness * change).mean()
     return loss, (state.positions - goals).detach().norm(dim=-1), volume / window, change_mean / max(changes, 1)
+
+
+def kicked(state: sim.SimState, max_speed: float, generator: torch.Generator) -> sim.SimState:
+    """The state with every sphere's velocity pushed in a random direction at a speed uniform in [0, max_speed]."""
+    shape = state.velocities.shape  # [B, K, 3]
+    direction = torch.randn(shape, generator=generator, dtype=torch.float64)
+    direction = direction / direction.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    speed = max_speed * torch.rand(shape[:-1] + (1,), generator=generator, dtype=torch.float64)  # [B, K, 1]
+    return dataclasses.replace(state, velocities=state.velocities + (direction * speed).to(state.velocities))
 
 
 def learning_rate(cfg: TrainConfig, iteration: int) -> float:
@@ -308,6 +324,8 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
         raise ValueError(f"excursion and excursion_radius must be >= 0, got {cfg.excursion}, {cfg.excursion_radius}")
     if not (cfg.stillness >= 0 and cfg.stillness_radius > 0):
         raise ValueError(f"need stillness >= 0 and stillness_radius > 0, got {cfg.stillness}, {cfg.stillness_radius}")
+    if not cfg.kick_speed >= 0:
+        raise ValueError(f"kick_speed must be >= 0, got {cfg.kick_speed}")
     if cfg.episodes not in ("train", "eval"):
         raise ValueError(f"episodes must be 'train' or 'eval', got '{cfg.episodes}'")
     scenario = spec.train if cfg.episodes == "train" else spec.eval
@@ -431,6 +449,7 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
                             "excursion": [cfg.excursion, cfg.excursion_radius],
                             "stillness": [cfg.stillness, cfg.stillness_radius],
                             "stillness_norm": cfg.stillness_norm,
+                            "kick_speed": cfg.kick_speed,
                             "lr": cfg.lr,
                             "lr_final": cfg.lr_final,
                             "init_from": init_from,
