@@ -10,6 +10,7 @@ deviation over time, histograms of the final distance and of the path excess).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import pathlib
 import time
@@ -27,7 +28,7 @@ from models import metrics  # noqa: E402
 from models.pretrained import load_pretrained, sim_mismatch  # noqa: E402
 from models.reach import with_emitter_reach  # noqa: E402
 from models.symmetry import SymmetrisedPolicy, task_symmetries  # noqa: E402
-from models.tasks import get_task, sample_episodes  # noqa: E402
+from models.tasks import get_task, random_pushes, sample_episodes  # noqa: E402
 
 RESULTS_DIR = pathlib.Path(__file__).resolve().parent.parent / "results"
 EVAL_SEED = 7_777_777  # seeds the evaluation episodes' initial conditions
@@ -44,13 +45,19 @@ def start_state(world: sim.World, episodes) -> sim.SimState:
 
 
 @torch.no_grad()
-def rollout(policy, world: sim.World, episodes, steps: int, progress: bool = False):
-    """Run B episodes for `steps` steps. Returns positions [B, T+1, K, 3] and outputs [B, T, G, G]."""
+def rollout(policy, world: sim.World, episodes, steps: int, progress: bool = False, push=None, push_step: int = 0):
+    """Run B episodes for `steps` steps. Returns positions [B, T+1, K, 3] and outputs [B, T, G, G].
+
+    push: None, or velocity kicks [B, K, 3] (models.tasks.random_pushes) added to the spheres before step
+    `push_step`.
+    """
     goals = episodes.goals.to(world.device, world.dtype)
     state = start_state(world, episodes)
     h = policy.initial_hidden(world.batch_size)
     positions, outputs = [state.positions], []
-    for _ in tqdm(range(steps), disable=not progress, mininterval=5.0, leave=False):
+    for step in tqdm(range(steps), disable=not progress, mininterval=5.0, leave=False):
+        if push is not None and step == push_step:
+            state = dataclasses.replace(state, velocities=state.velocities + push.to(state.velocities))
         u, h = policy(state.positions, state.velocities, goals, h)
         state = world.step(state, u)
         positions.append(state.positions)
@@ -141,6 +148,8 @@ def main(
     min_goal_height: float | None = None,
     emitter_reach: float | None = None,
     emitter_reach_ramp: float | None = None,
+    push_speed: float = 0.0,
+    push_step: int = 300,
 ) -> dict:
     """Evaluate a policy on a task and write results/<task>/metrics.json and figures.
 
@@ -163,8 +172,15 @@ def main(
         emitter_reach: evaluate the policy with its outputs gated at this distance from the nearest sphere
             (models.features.reach_gate: on nearer, off farther; 0: no gate); None: the policy's own setting.
         emitter_reach_ramp: the gate's ramp width; None: the policy's own.
+        push_speed: > 0: before step `push_step` add to every sphere's velocity a push of this speed (units per
+            time) in a seeded random direction (models.tasks.random_pushes): does the policy recover?
+        push_step: the step of the push.
     """
     spec = get_task(task)
+    if not push_speed >= 0:
+        raise ValueError(f"push_speed must be >= 0, got {push_speed}")
+    if push_speed > 0 and not 0 <= push_step < max(steps, long_steps):
+        raise ValueError(f"push_step must be in [0, {max(steps, long_steps)}), got {push_step}")
     torch.set_num_threads(threads)
     net = load_pretrained(policy or spec.policy, device=device)
     if net.config.num_spheres != spec.eval.num_spheres:
@@ -182,11 +198,13 @@ def main(
     generator = torch.Generator().manual_seed(seed)
     cfg = sim.SimConfig(resolution=resolution, smoke=False)
     drawn = sample_episodes(spec.eval, episodes, generator, cfg)
+    # drawn after the episodes, so that those are the same with and without pushes
+    pushes = random_pushes(drawn.positions.shape[:2], push_speed, push_speed, generator)  # [B, K, 3]
     if min_goal_height is not None:
         chosen = (drawn.goals[..., 2] >= min_goal_height).all(dim=1).nonzero()[:, 0]  # [B'] episode indices
         if len(chosen) == 0:
             raise ValueError(f"no {task} episode of the {episodes} has every goal at z >= {min_goal_height}")
-        drawn = drawn.select(chosen)
+        drawn, pushes = drawn.select(chosen), pushes[chosen]
     episodes = drawn.positions.shape[0]
     mismatch = sim_mismatch(getattr(net, "training_info", {}).get("sim"), cfg)
     if mismatch:
@@ -196,7 +214,8 @@ def main(
     for start in tqdm(range(0, episodes, batch_size), disable=not progress, desc=f"eval {task}"):
         chunk = drawn.select(slice(start, start + batch_size))
         world = sim.World(cfg, batch_size=chunk.positions.shape[0], num_spheres=spec.eval.num_spheres, device=device)
-        p, u = rollout(net, world, chunk, total, progress=progress)
+        chunk_pushes = pushes[start : start + batch_size] if push_speed > 0 else None
+        p, u = rollout(net, world, chunk, total, progress=progress, push=chunk_pushes, push_step=push_step)
         positions.append(p)
         outputs.append(u)
     positions, outputs = torch.cat(positions).double(), torch.cat(outputs).double()
@@ -210,6 +229,7 @@ def main(
         "resolution": resolution,
         "seed": seed,
         "min_goal_height": min_goal_height,
+        "push": {"speed": push_speed, "step": push_step} if push_speed > 0 else None,
         "emitter_reach": [net.config.emitter_reach, net.config.emitter_reach_ramp],
         "wall_seconds": round(time.monotonic() - began, 1),
         "sim_mismatch": mismatch,

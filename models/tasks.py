@@ -125,6 +125,14 @@ def _table_positions(batch, spheres, radius, domain_size, generator) -> torch.Te
     return torch.cat([xy, z], dim=-1)
 
 
+def random_pushes(shape, low: float, high: float, generator: torch.Generator) -> torch.Tensor:
+    """Velocity kicks [B, K, 3] for shape (B, K) (float64): directions uniform on the sphere, speeds uniform in
+    [low, high] (units / time), for training and testing recovery from a disturbance."""
+    direction = torch.randn(tuple(shape) + (3,), generator=generator, dtype=torch.float64)
+    direction = direction / direction.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    return direction * _uniform(tuple(shape) + (1,), low, high, generator)
+
+
 def starts_crossed(positions: torch.Tensor) -> torch.Tensor:
     """[B] bool: two spheres at positions [B, 2, 3] stand crossed, sphere 1 right of sphere 2 (x1 > x2), so that
     on the way to the two objects' goals (sphere 1 left, sphere 2 right) their paths cross."""

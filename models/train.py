@@ -57,7 +57,7 @@ from models import pretrained
 from models.controller import ControllerConfig, RecurrentConvController
 from models.pretrained import sim_mismatch
 from models.symmetry import SymmetrisedPolicy, task_symmetries
-from models.tasks import Scenario, get_task, sample_episodes
+from models.tasks import Scenario, get_task, random_pushes, sample_episodes
 from sim.rollout import advance
 
 
@@ -126,7 +126,8 @@ def _episode_loss(policy, world: sim.World, scenario: Scenario, cfg: TrainConfig
             state = world.step(state, previous)
     state, h = state.detach(), h.detach()
     if cfg.kick_speed > 0:
-        state = kicked(state, cfg.kick_speed, generator)
+        push = random_pushes(state.velocities.shape[:2], 0.0, cfg.kick_speed, generator)  # [B, K, 3]
+        state = dataclasses.replace(state, velocities=state.velocities + push.to(state.velocities))
 
     window = min(cfg.backprop_steps, steps)
     path = torch.zeros(cfg.batch_size, device=device, dtype=dtype)  # sum_k |x_k - g|^2, [B]
@@ -163,15 +164,6 @@ def _episode_loss(policy, world: sim.World, scenario: Scenario, cfg: TrainConfig
     shaping = cfg.excursion * excursion + cfg.stillness * motion
     loss = (final + (path + shaping) / window + beta * energy + cfg.smoothness * change).mean()
     return loss, (state.positions - goals).detach().norm(dim=-1), volume / window, change_mean / max(changes, 1)
-
-
-def kicked(state: sim.SimState, max_speed: float, generator: torch.Generator) -> sim.SimState:
-    """The state with every sphere's velocity pushed in a random direction at a speed uniform in [0, max_speed]."""
-    shape = state.velocities.shape  # [B, K, 3]
-    direction = torch.randn(shape, generator=generator, dtype=torch.float64)
-    direction = direction / direction.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    speed = max_speed * torch.rand(shape[:-1] + (1,), generator=generator, dtype=torch.float64)  # [B, K, 1]
-    return dataclasses.replace(state, velocities=state.velocities + (direction * speed).to(state.velocities))
 
 
 def learning_rate(cfg: TrainConfig, iteration: int) -> float:

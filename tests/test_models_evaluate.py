@@ -4,6 +4,7 @@ import pytest
 import torch
 
 import models
+import sim
 from models import evaluate
 from models.tasks import get_task, sample_episodes
 
@@ -100,3 +101,25 @@ def test_emitter_reach_gates_the_evaluated_policy(policy_dir, tmp_path):
     assert gated["steps_10"]["emitted_volume_mean"] < 0.5 * plain["steps_10"]["emitted_volume_mean"]
     with pytest.raises(ValueError, match="emitter_reach must be >= 0"):
         run(policy_dir, tmp_path / "bad", long_steps=0, emitter_reach=-5.0)
+
+
+def test_a_push_changes_the_episodes_only_from_its_step(policy_dir, tmp_path):
+    policy = models.load_pretrained(policy_dir)
+    drawn = sample_episodes(get_task("keep").eval, 3, torch.Generator().manual_seed(1))
+    world = sim.World(sim.SimConfig(resolution=8, smoke=False), batch_size=3)
+    push = torch.tensor([[[1.0, 0.0, 0.0]], [[0.0, -1.0, 0.0]], [[0.0, 0.0, 1.0]]], dtype=torch.float64)
+    plain, _ = evaluate.rollout(policy, world, drawn, 10)
+    pushed, _ = evaluate.rollout(policy, world, drawn, 10, push=push, push_step=5)
+    torch.testing.assert_close(pushed[:, :6], plain[:, :6])
+    moved = (pushed[:, 6] - plain[:, 6])[:, 0]  # [B, 3]: each sphere went the way it was pushed
+    assert moved[0, 0] > 0.1 and moved[1, 1] < -0.1 and moved[2, 2] > 0.1
+
+    result = run(policy_dir, tmp_path / "pushed", task="keep", long_steps=0, push_speed=1.0, push_step=5)
+    assert result["push"] == {"speed": 1.0, "step": 5}
+    plain_result = run(policy_dir, tmp_path / "plain", task="keep", long_steps=0)
+    assert plain_result["push"] is None
+    assert result["steps_10"]["max_distance"]["mean"] > plain_result["steps_10"]["max_distance"]["mean"]
+    with pytest.raises(ValueError, match="push_step must be in"):
+        run(policy_dir, tmp_path / "late", long_steps=0, push_speed=1.0, push_step=10)
+    with pytest.raises(ValueError, match="push_speed must be >= 0"):
+        run(policy_dir, tmp_path / "bad", long_steps=0, push_speed=-1.0)

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 import sim
-from models.tasks import GOAL_HIGH, GOAL_LOW, TASKS, get_task, sample_episodes
+from models.tasks import GOAL_HIGH, GOAL_LOW, TASKS, get_task, random_pushes, sample_episodes
 
 
 def draw(name, batch=400, seed=0, train=False):
@@ -90,3 +90,14 @@ def test_presets():
     assert {t.policy for t in TASKS.values()} == {"keep", "move", "two_objects", "energy"}
     with pytest.raises(ValueError, match="unknown task"):
         get_task("fly")
+
+
+def test_random_pushes_have_their_speeds_and_no_preferred_direction():
+    pushes = random_pushes((500, 2), 0.0, 0.5, torch.Generator().manual_seed(1))
+    assert pushes.shape == (500, 2, 3) and pushes.dtype == torch.float64
+    speeds = pushes.norm(dim=-1)
+    assert speeds.max() <= 0.5 and speeds.min() < 0.01 and speeds.max() > 0.49
+    assert speeds.mean() == pytest.approx(0.25, abs=0.02)  # uniform in [0, 0.5]
+    assert (pushes / speeds[..., None]).mean(dim=(0, 1)).abs().max() < 0.06
+    exact = random_pushes((500, 2), 0.3, 0.3, torch.Generator().manual_seed(1))
+    torch.testing.assert_close(exact.norm(dim=-1), torch.full((500, 2), 0.3, dtype=torch.float64))

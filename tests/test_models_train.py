@@ -207,18 +207,7 @@ def test_absolute_stillness_weighs_the_speed_not_its_square():
         train.main("move", train.TrainConfig(stillness_norm="cubic", **TINY))
 
 
-def test_kick_pushes_each_sphere_once_at_the_window_start():
-    world = sim.World(sim.SimConfig(resolution=8, smoke=False), batch_size=64, num_spheres=2)
-    state = world.reset(positions=torch.tensor([[30.0, 50.0, 30.0], [70.0, 50.0, 30.0]]).expand(64, 2, 3))
-    pushed = train.kicked(state, 0.5, torch.Generator().manual_seed(1))
-    speeds = (pushed.velocities - state.velocities).norm(dim=-1)  # [B, K]
-    assert speeds.max() <= 0.5 and speeds.min() < 0.1 and speeds.max() > 0.4  # uniform in [0, 0.5]
-    assert speeds.std() > 0.1
-    directions = (pushed.velocities - state.velocities) / speeds[..., None]
-    assert directions.mean(dim=(0, 1)).abs().max() < 0.2  # no preferred direction
-    torch.testing.assert_close(pushed.positions, state.positions)
-    torch.testing.assert_close(pushed.velocity_z, state.velocity_z)
-
+def test_kick_changes_the_window_seeded():
     plain = _shaped_loss("keep")
     assert _shaped_loss("keep", kick_speed=0.0) == plain
     assert _shaped_loss("keep", kick_speed=0.5) != plain
