@@ -27,7 +27,8 @@ sees an arrived sphere's slow drift (a few units over hundreds of steps), which 
 `--kick-speed S` pushes every sphere at the start of the backpropagated window, in a random direction at a
 speed uniform in [0, S] units per time (not in the paper; 0 by default): the keep policy fails by drifting off a
 goal it has held for hundreds of steps (README, Results), but its windows mostly start with a sphere already
-held in developed plumes, so little in them teaches a recovery; after a push every window is one.
+held in developed plumes, so little in them teaches a recovery; after a push every window is one. Measured,
+it made keep hold fewer (README, Results).
 `--recompute-physics` stores only each backpropagated step's input state and reruns the simulator step in the
 backward pass (activation checkpointing): longer windows and batches fit in memory for one more simulator
 forward per backpropagated step.
