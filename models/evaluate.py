@@ -10,7 +10,6 @@ deviation over time, histograms of the final distance and of the path excess).
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import pathlib
 import time
@@ -28,7 +27,7 @@ from models import metrics  # noqa: E402
 from models.pretrained import load_pretrained, sim_mismatch  # noqa: E402
 from models.reach import with_emitter_reach  # noqa: E402
 from models.symmetry import SymmetrisedPolicy, task_symmetries  # noqa: E402
-from models.tasks import get_task, random_pushes, sample_episodes  # noqa: E402
+from models.tasks import get_task, pushed, random_pushes, sample_episodes  # noqa: E402
 
 RESULTS_DIR = pathlib.Path(__file__).resolve().parent.parent / "results"
 EVAL_SEED = 7_777_777  # seeds the evaluation episodes' initial conditions
@@ -57,7 +56,7 @@ def rollout(policy, world: sim.World, episodes, steps: int, progress: bool = Fal
     positions, outputs = [state.positions], []
     for step in tqdm(range(steps), disable=not progress, mininterval=5.0, leave=False):
         if push is not None and step == push_step:
-            state = dataclasses.replace(state, velocities=state.velocities + push.to(state.velocities))
+            state = pushed(state, push)
         u, h = policy(state.positions, state.velocities, goals, h)
         state = world.step(state, u)
         positions.append(state.positions)

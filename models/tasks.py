@@ -133,6 +133,11 @@ def random_pushes(shape, low: float, high: float, generator: torch.Generator) ->
     return direction * _uniform(tuple(shape) + (1,), low, high, generator)
 
 
+def pushed(state: sim.SimState, push: torch.Tensor) -> sim.SimState:
+    """The state with `push` [B, K, 3] (units / time, e.g. from random_pushes) added to its spheres' velocities."""
+    return dataclasses.replace(state, velocities=state.velocities + push.to(state.velocities))
+
+
 def starts_crossed(positions: torch.Tensor) -> torch.Tensor:
     """[B] bool: two spheres at positions [B, 2, 3] stand crossed, sphere 1 right of sphere 2 (x1 > x2), so that
     on the way to the two objects' goals (sphere 1 left, sphere 2 right) their paths cross."""

@@ -58,7 +58,7 @@ from models import pretrained
 from models.controller import ControllerConfig, RecurrentConvController
 from models.pretrained import sim_mismatch
 from models.symmetry import SymmetrisedPolicy, task_symmetries
-from models.tasks import Scenario, get_task, random_pushes, sample_episodes
+from models.tasks import Scenario, get_task, pushed, random_pushes, sample_episodes
 from sim.rollout import advance
 
 
@@ -127,8 +127,7 @@ def _episode_loss(policy, world: sim.World, scenario: Scenario, cfg: TrainConfig
             state = world.step(state, previous)
     state, h = state.detach(), h.detach()
     if cfg.kick_speed > 0:
-        push = random_pushes(state.velocities.shape[:2], 0.0, cfg.kick_speed, generator)  # [B, K, 3]
-        state = dataclasses.replace(state, velocities=state.velocities + push.to(state.velocities))
+        state = pushed(state, random_pushes(state.velocities.shape[:2], 0.0, cfg.kick_speed, generator))
 
     window = min(cfg.backprop_steps, steps)
     path = torch.zeros(cfg.batch_size, device=device, dtype=dtype)  # sum_k |x_k - g|^2, [B]
