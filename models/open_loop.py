@@ -9,6 +9,12 @@ so 250 steps of 4 episodes fit in about 1.5 GB at 32^3). The loss counts how far
 `margin` units of its goal, at every step. An episode the optimiser holds within 5 units is one that some
 sequence of outputs holds; one it cannot hold is evidence, not proof (the optimiser is local), that the
 simulator does not allow it. Writes results/open_loop/<task>.json.
+
+    fluid-streams open-loop --task keep --objective stillness --episodes 15 20 86 91 --steps 200
+
+`--objective stillness` adds to that loss the path the sphere travels after its first `settle_steps` steps:
+how still can any sequence of outputs hold a sphere? The path a held sphere travels is what the path-excess
+metric counts after arrival. Writes results/open_loop/<task>_stillness.json.
 """
 
 from __future__ import annotations
@@ -16,6 +22,7 @@ from __future__ import annotations
 import json
 import pathlib
 import time
+from typing import Literal
 
 import torch
 import tyro
@@ -28,20 +35,28 @@ from models.tasks import Episodes, get_task, sample_episodes
 from sim.rollout import advance
 
 
-def held_distances(world: sim.World, episodes: Episodes, logits: torch.Tensor) -> torch.Tensor:
-    """Distance to the goal after each step under outputs sigmoid(logits) [B, T, G, G]: [B, T, K]."""
+def held_positions(world: sim.World, episodes: Episodes, logits: torch.Tensor) -> torch.Tensor:
+    """The spheres' positions after each step under outputs sigmoid(logits) [B, T, G, G]: [B, T, K, 3]."""
     state = start_state(world, episodes)
-    goals = episodes.goals.to(world.device, world.dtype)
-    distances = []
+    positions = []
     for k in range(logits.shape[1]):
         state = advance(world, state, torch.sigmoid(logits[:, k]), recompute=True)
-        distances.append((state.positions - goals).norm(dim=-1))
-    return torch.stack(distances, dim=1)
+        positions.append(state.positions)
+    return torch.stack(positions, dim=1)
 
 
 def straying_loss(distances: torch.Tensor, margin: float) -> torch.Tensor:
     """Per episode, mean over steps of max(d - margin, 0)^2 plus 1% of d^2 (a pull towards the goal inside)."""
     return (torch.relu(distances - margin) ** 2 + 0.01 * distances**2).mean(dim=(1, 2))  # [B]
+
+
+def path_after(positions: torch.Tensor, settle_steps: int) -> torch.Tensor:
+    """[B]: the length of the spheres' path [B, T, K, 3] from step `settle_steps` on, summed over the spheres.
+
+    Smoothed at rest (sqrt(|dx|^2 + 1e-12)), so that a sphere at rest has a gradient; the metrics' path length.
+    """
+    moves = positions[:, settle_steps:].diff(dim=1)  # [B, T - settle_steps - 1, K, 3]
+    return (moves.pow(2).sum(dim=-1) + 1e-12).sqrt().sum(dim=(1, 2))
 
 
 def main(
@@ -51,6 +66,8 @@ def main(
     iterations: int = 30,
     lr: float = 0.05,
     margin: float = 2.5,
+    objective: Literal["straying", "stillness"] = "straying",
+    settle_steps: int = 50,
     policy: str = "",
     resolution: int = 32,
     seed: int = EVAL_SEED,
@@ -66,6 +83,9 @@ def main(
         iterations: Adam steps.
         lr: Adam learning rate on the outputs' logits.
         margin: distance to the goal (domain units) from which straying is penalised.
+        objective: "straying" (distance beyond the margin) or "stillness" (that plus the path length travelled
+            after `settle_steps`).
+        settle_steps: steps at the start whose motion the stillness objective does not count (and not reported).
         policy: warm-start policy (pretrained name or directory); "" uses the task's.
         resolution: simulation grid (the evaluation's 32).
         seed: the evaluation's episode seed.
@@ -82,6 +102,8 @@ def main(
         raise ValueError(f"episodes must be indices in 0..{drawn_all.goals.shape[0] - 1}, got {list(episodes)}")
     if steps < 1 or iterations < 0 or lr <= 0 or margin < 0:
         raise ValueError("steps must be >= 1, iterations >= 0, lr > 0 and margin >= 0")
+    if not 0 <= settle_steps < steps - 1:
+        raise ValueError(f"settle_steps must be in [0, steps - 1) = [0, {steps - 1}), got {settle_steps}")
     torch.set_num_threads(threads)
     drawn = drawn_all.select(torch.tensor(episodes))
     world = sim.World(sim.SimConfig(resolution=resolution, smoke=False), batch_size=len(episodes), num_spheres=1)
@@ -89,15 +111,20 @@ def main(
     _, policy_outputs = rollout(net, world, drawn, steps)  # [B, T, G, G]
     logits = torch.logit(policy_outputs.clamp(1e-3, 1 - 1e-3)).requires_grad_(True)
     optimiser = torch.optim.Adam([logits], lr=lr)
-    began, history = time.monotonic(), []
+    goals = drawn.goals.to(world.device, world.dtype)
+    began, history, paths = time.monotonic(), [], []
     for iteration in range(iterations + 1):
-        distances = held_distances(world, drawn, logits)  # [B, T, 1]
+        positions = held_positions(world, drawn, logits)  # [B, T, 1, 3]
+        distances = (positions - goals[:, None]).norm(dim=-1)  # [B, T, 1]
+        path = path_after(positions, settle_steps)  # [B]
         history.append([round(d, 2) for d in distances.detach().amax(dim=(1, 2)).tolist()])
-        print(f"iteration {iteration:3d}  max distance per episode {history[-1]}", flush=True)
+        paths.append([round(p, 3) for p in path.detach().tolist()])
+        print(f"iteration {iteration:3d}  max distance {history[-1]}  path after settling {paths[-1]}", flush=True)
         if iteration == iterations:
             break
+        loss = straying_loss(distances, margin) + (path if objective == "stillness" else 0.0)
         optimiser.zero_grad()
-        straying_loss(distances, margin).sum().backward()
+        loss.sum().backward()
         torch.nn.utils.clip_grad_norm_([logits], 10.0)  # the rollout's gradient can spike; Adam rescales anyway
         optimiser.step()
     result = {
@@ -109,17 +136,23 @@ def main(
         "iterations": iterations,
         "lr": lr,
         "margin": margin,
+        "objective": objective,
+        "settle_steps": settle_steps,
         "resolution": resolution,
         "wall_seconds": round(time.monotonic() - began, 1),
         "policy_max_distance": history[0],
         "optimised_max_distance": history[-1],
         "held_within_5": [d < metrics.WITHIN for d in history[-1]],
         "max_distance_by_iteration": history,
+        "policy_path_after_settling": paths[0],
+        "optimised_path_after_settling": paths[-1],
+        "path_after_settling_by_iteration": paths,
         "optimised_volume": torch.sigmoid(logits.detach()).mean(dim=(1, 2, 3)).tolist(),
     }
-    path = pathlib.Path(out) if out else RESULTS_DIR / "open_loop" / f"{task}.json"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(result, indent=2) + "\n")
+    suffix = "_stillness" if objective == "stillness" else ""
+    out_path = pathlib.Path(out) if out else RESULTS_DIR / "open_loop" / f"{task}{suffix}.json"
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    out_path.write_text(json.dumps(result, indent=2) + "\n")
     return result
 
 

@@ -12,6 +12,19 @@ def test_straying_loss_counts_distance_beyond_the_margin():
     assert loss.tolist() == pytest.approx([(0.25 + 0.01 * (1 + 9)) / 2, (16 + 0.01 * (6.25 + 42.25)) / 2])
 
 
+def test_path_after_settling_counts_only_the_later_steps_and_has_a_gradient_at_rest():
+    # one sphere: 3 units along x over steps 0-3, then at rest for two steps
+    xs = torch.tensor([0.0, 1.0, 2.0, 3.0, 3.0, 3.0], dtype=torch.float64)
+    positions = torch.stack([xs, torch.zeros_like(xs), torch.zeros_like(xs)], dim=-1)[None, :, None]  # [1, 6, 1, 3]
+    positions.requires_grad_(True)
+    assert open_loop.path_after(positions, 0).item() == pytest.approx(3.0, abs=1e-5)
+    assert open_loop.path_after(positions, 2).item() == pytest.approx(1.0, abs=1e-5)
+    at_rest = open_loop.path_after(positions, 3)
+    assert at_rest.item() == pytest.approx(0.0, abs=1e-5)
+    at_rest.backward()
+    assert torch.isfinite(positions.grad).all()
+
+
 def test_descending_the_open_loop_loss_holds_a_falling_sphere_closer():
     world = sim.World(sim.SimConfig(resolution=8, smoke=False), batch_size=1, num_spheres=1)
     start = torch.tensor([[[50.0, 50.0, 30.0]]], dtype=torch.float64)
@@ -20,7 +33,9 @@ def test_descending_the_open_loop_loss_holds_a_falling_sphere_closer():
     optimiser = torch.optim.Adam([logits], lr=0.2)
     losses = []
     for _ in range(5):
-        loss = open_loop.straying_loss(open_loop.held_distances(world, episodes, logits), margin=0.0).sum()
+        loss = open_loop.straying_loss(
+            (open_loop.held_positions(world, episodes, logits) - start).norm(dim=-1), 0.0
+        ).sum()
         losses.append(loss.item())
         optimiser.zero_grad()
         loss.backward()
@@ -36,11 +51,27 @@ def test_open_loop_rejects_bad_requests(tmp_path):
         open_loop.main(task="keep", episodes=(100,), out=str(tmp_path / "x.json"))
     with pytest.raises(ValueError, match="steps must be >= 1"):
         open_loop.main(task="keep", steps=0, out=str(tmp_path / "x.json"))
+    with pytest.raises(ValueError, match="settle_steps must be in"):
+        open_loop.main(task="keep", steps=10, settle_steps=9, out=str(tmp_path / "x.json"))
 
 
 def test_open_loop_writes_its_result(tmp_path):
     out = tmp_path / "keep.json"
-    result = open_loop.main(task="keep", episodes=(3, 5), steps=4, iterations=1, resolution=8, threads=1, out=str(out))
+    result = open_loop.main(
+        task="keep", episodes=(3, 5), steps=4, settle_steps=1, iterations=1, resolution=8, threads=1, out=str(out)
+    )
     assert out.exists() and len(result["max_distance_by_iteration"]) == 2
     assert result["policy_max_distance"] == result["max_distance_by_iteration"][0]
     assert len(result["held_within_5"]) == 2 and len(result["goals"]) == 2
+
+
+def test_the_stillness_objective_reports_the_path_after_settling(tmp_path):
+    out = tmp_path / "keep_stillness.json"
+    result = open_loop.main(
+        task="keep", objective="stillness", episodes=(3,), steps=6, settle_steps=2, iterations=1, resolution=8,
+        threads=1, out=str(out),
+    )  # fmt: skip
+    assert out.exists() and result["objective"] == "stillness"
+    assert len(result["path_after_settling_by_iteration"]) == 2
+    assert result["policy_path_after_settling"] == result["path_after_settling_by_iteration"][0]
+    assert result["optimised_path_after_settling"][0] >= 0.0
