@@ -53,7 +53,8 @@ def straying_loss(distances: torch.Tensor, margin: float) -> torch.Tensor:
 def path_after(positions: torch.Tensor, settle_steps: int) -> torch.Tensor:
     """[B]: the length of the spheres' path [B, T, K, 3] from step `settle_steps` on, summed over the spheres.
 
-    Smoothed at rest (sqrt(|dx|^2 + 1e-12)), so that a sphere at rest has a gradient; the metrics' path length.
+    Measured as metrics.path_excess_percent measures a path, step by step; smoothed at rest (sqrt(|dx|^2 + 1e-12))
+    so that a sphere at rest has a gradient.
     """
     moves = positions[:, settle_steps:].diff(dim=1)  # [B, T - settle_steps - 1, K, 3]
     return (moves.pow(2).sum(dim=-1) + 1e-12).sqrt().sum(dim=(1, 2))
@@ -85,7 +86,8 @@ def main(
         margin: distance to the goal (domain units) from which straying is penalised.
         objective: "straying" (distance beyond the margin) or "stillness" (that plus the path length travelled
             after `settle_steps`).
-        settle_steps: steps at the start whose motion the stillness objective does not count (and not reported).
+        settle_steps: steps at the start whose motion the path after settling leaves out (the stillness term;
+            reported for either objective).
         policy: warm-start policy (pretrained name or directory); "" uses the task's.
         resolution: simulation grid (the evaluation's 32).
         seed: the evaluation's episode seed.
