@@ -111,18 +111,39 @@ def _uniform(shape, low, high, generator) -> torch.Tensor:
     return low + (high - low) * torch.rand(shape, generator=generator, dtype=torch.float64)
 
 
+def _apart(points: torch.Tensor, draw, radius: float, chosen: torch.Tensor | None = None) -> torch.Tensor:
+    """points [B, K, D] with the `chosen` episodes ([B] bool; None: all) whose spheres overlap (centres closer
+    than 2 radii + 1) replaced by draw(n) [n, K, D] until none does. Episodes not chosen draw nothing."""
+    chosen = torch.ones(points.shape[0], dtype=torch.bool) if chosen is None else chosen
+    eye = torch.eye(points.shape[1], dtype=points.dtype) * 1e9
+    for _ in range(1000):
+        gap = (points[:, :, None] - points[:, None]).norm(dim=-1) + eye  # [B, K, K]
+        overlapping = (gap < 2 * radius + 1.0).any(dim=(1, 2)) & chosen
+        if not overlapping.any():
+            return points
+        points[overlapping] = draw(int(overlapping.sum()))
+    raise ValueError(f"could not place {points.shape[1]} spheres of radius {radius} apart in 1000 draws")
+
+
 def _table_positions(batch, spheres, radius, domain_size, generator) -> torch.Tensor:
     """Resting starts [B, K, 3]; spheres of one episode are redrawn until none overlap."""
     low, high = TABLE_MARGIN, domain_size - TABLE_MARGIN
-    xy = _uniform((batch, spheres, 2), low, high, generator)
-    for _ in range(1000):
-        gap = (xy[:, :, None] - xy[:, None]).norm(dim=-1) + torch.eye(spheres, dtype=xy.dtype) * 1e9
-        overlapping = (gap < 2 * radius + 1.0).any(dim=(1, 2))
-        if not overlapping.any():
-            break
-        xy[overlapping] = _uniform((int(overlapping.sum()), spheres, 2), low, high, generator)
+    xy = _apart(
+        _uniform((batch, spheres, 2), low, high, generator),
+        lambda n: _uniform((n, spheres, 2), low, high, generator),
+        radius,
+    )
     z = torch.full((batch, spheres, 1), float(radius), dtype=xy.dtype)
     return torch.cat([xy, z], dim=-1)
+
+
+def _air_positions(batch, spheres, domain_size, generator) -> torch.Tensor:
+    """In-the-air starts [B, K, 3]: x, y kept 5 units further in than table starts, heights in AIR_HEIGHT."""
+    low, high = TABLE_MARGIN + 5, domain_size - TABLE_MARGIN - 5
+    return torch.cat(
+        [_uniform((batch, spheres, 2), low, high, generator), _uniform((batch, spheres, 1), *AIR_HEIGHT, generator)],
+        dim=-1,
+    )
 
 
 def random_pushes(shape, low: float, high: float, generator: torch.Generator) -> torch.Tensor:
@@ -177,15 +198,10 @@ def sample_episodes(
     kind = torch.multinomial(shares, b, replacement=True, generator=generator)  # [B]: 0 table, 1 goal, 2 air
 
     table = _table_positions(b, k, sphere_radius, domain_size, generator)
-    air = torch.cat(
-        [
-            _uniform((b, k, 2), TABLE_MARGIN + 5, domain_size - TABLE_MARGIN - 5, generator),
-            _uniform((b, k, 1), *AIR_HEIGHT, generator),
-        ],
-        dim=-1,
-    )
-    if k > 1:  # spheres of one episode in the air could overlap; start them on the table instead
-        air = table
+    air = _air_positions(b, k, domain_size, generator)
+    # Only the episodes that start in the air redraw overlapping spheres, so that scenarios without air starts
+    # (every evaluation of two objects) draw the same episodes as before air starts took several spheres.
+    air = _apart(air, lambda n: _air_positions(n, k, domain_size, generator), sphere_radius, chosen=kind == 2)
     air_velocity = _uniform((b, k, 3), -MAX_START_SPEED, MAX_START_SPEED, generator)
     select = kind[:, None, None]
     positions = torch.where(select == 0, table, torch.where(select == 1, goals, air))

@@ -79,6 +79,21 @@ def test_two_objects_fixed_goals_and_no_overlap():
     assert ((e.positions[:, 0] - e.positions[:, 1]).norm(dim=-1) >= 20.0).all()
 
 
+def test_two_spheres_start_in_the_air_apart_and_moving():
+    e = draw("two_objects", batch=2000, train=True)  # the training mix: a fifth of the episodes in the air
+    airborne = (e.positions[..., 2] > 10.0).all(dim=1)  # [B]
+    assert 0.15 < airborne.double().mean().item() < 0.25
+    assert (e.velocities[airborne] != 0).all() and (e.velocities[~airborne] == 0).all()
+    gap = (e.positions[:, 0] - e.positions[:, 1]).norm(dim=-1)
+    assert (gap >= 21.0).all()  # 2 radii + 1 apart, in the air as on the table
+
+
+def test_spheres_that_cannot_be_placed_apart_are_an_error():
+    scenario = dataclasses.replace(TASKS["two_objects"].eval, num_spheres=30, fixed_goals=None)
+    with pytest.raises(ValueError, match="could not place 30 spheres"):
+        sample_episodes(scenario, 2, torch.Generator().manual_seed(0), sim.SimConfig(sphere_radius=25.0))
+
+
 def test_seeded_and_reproducible():
     a, b, c = draw("move_wind", seed=3), draw("move_wind", seed=3), draw("move_wind", seed=4)
     assert torch.equal(a.positions, b.positions) and torch.equal(a.wind, b.wind)
