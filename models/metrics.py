@@ -162,19 +162,28 @@ def on_their_sides(positions: torch.Tensor) -> torch.Tensor:
     return on_its_side(positions).all(dim=1)
 
 
-def two_objects_failures(positions: torch.Tensor, sphere_radius: float = 10.0, tolerance: float = 1.0) -> dict:
+def two_objects_failures(
+    positions: torch.Tensor, sphere_radius: float = 10.0, tolerance: float = 1.0, goal_top: float = GOAL_HIGH[2]
+) -> dict:
     """How two-objects episodes fail: of the episodes in which not both spheres end on their side, the shares in
-    which one of them does, in which the spheres touched (centres within 2 radii + `tolerance` at some step)
-    and in which a sphere left short of its side ends in the air (more than `tolerance` above resting height).
+    which one of them does, in which the spheres touched (centres within 2 radii + `tolerance` at some step),
+    in which a sphere left short of its side ends in the air (more than `tolerance` above resting height) and
+    in which a sphere rose above `goal_top` (the top of the goal box) at some step.
 
-    Returns {"episodes": n, "one_on_its_side": ..., "touched": ..., "short_one_in_the_air": ...}, plus "touched"
-    over all episodes as "touched_all"; n = 0 gives only {"episodes": 0, "touched_all": ...}.
+    Returns {"episodes": n, "one_on_its_side": ..., "touched": ..., "short_one_in_the_air": ..., "rose": ...},
+    plus "touched" and "rose" over all episodes as "touched_all" and "rose_all"; n = 0 gives only
+    {"episodes": 0, "touched_all": ..., "rose_all": ...}.
     """
     gap = (positions[:, :, 0] - positions[:, :, 1]).norm(dim=-1).amin(dim=1)  # [B]: closest centre distance
     touched = gap <= 2 * sphere_radius + tolerance
     sides = on_its_side(positions)  # [B, 2]
     failed = ~sides.all(dim=1)
-    result = {"episodes": int(failed.sum()), "touched_all": touched.double().mean().item()}
+    rose = (positions[..., 2] > goal_top).flatten(1).any(dim=1)  # [B]
+    result = {
+        "episodes": int(failed.sum()),
+        "touched_all": touched.double().mean().item(),
+        "rose_all": rose.double().mean().item(),
+    }
     if not failed.any():
         return result
     in_the_air = positions[:, -1, :, 2] > sphere_radius + tolerance  # [B, 2]
@@ -184,6 +193,7 @@ def two_objects_failures(positions: torch.Tensor, sphere_radius: float = 10.0, t
         "one_on_its_side": sides[failed].any(dim=1).double().mean().item(),
         "touched": touched[failed].double().mean().item(),
         "short_one_in_the_air": short_in_the_air[failed].double().mean().item(),
+        "rose": rose[failed].double().mean().item(),
     }
 
 

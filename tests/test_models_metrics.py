@@ -66,12 +66,13 @@ def test_two_objects_failures_tell_collisions_and_stranded_spheres_apart():
     positions[1, 1, 1, 0] = 50.0  # episode 1: sphere 2 touches sphere 1 (gap 20), then sphere 1 ends short
     positions[1, -1, 0, 0] = 40.0
     positions[2, -1, 1] = torch.tensor([60.0, 0.0, 35.0])  # episode 2: sphere 2 ends short, held in the air
+    positions[2, 1, 1, 2] = 55.0  # ... after rising above the goals' top (50) on the way
     failures = metrics.two_objects_failures(positions)
     assert failures == {
-        "episodes": 2, "touched_all": pytest.approx(1 / 3), "one_on_its_side": 1.0, "touched": 0.5,
-        "short_one_in_the_air": 0.5,
+        "episodes": 2, "touched_all": pytest.approx(1 / 3), "rose_all": pytest.approx(1 / 3),
+        "one_on_its_side": 1.0, "touched": 0.5, "short_one_in_the_air": 0.5, "rose": 0.5,
     }  # fmt: skip
-    assert metrics.two_objects_failures(positions[:1]) == {"episodes": 0, "touched_all": 0.0}
+    assert metrics.two_objects_failures(positions[:1]) == {"episodes": 0, "touched_all": 0.0, "rose_all": 0.0}
     summary = metrics.summarise(positions, torch.zeros(3, 2, 3), torch.zeros(3, 2, 8, 8), "two_objects")
     assert summary["failures"] == failures
 
