@@ -67,11 +67,14 @@ def test_open_loop_writes_its_result(tmp_path):
 
 def test_the_stillness_objective_reports_the_path_after_settling(tmp_path):
     out = tmp_path / "keep_stillness.json"
-    result = open_loop.main(
-        task="keep", objective="stillness", episodes=(3,), steps=6, settle_steps=2, iterations=1, resolution=8,
-        threads=1, out=str(out),
-    )  # fmt: skip
+    run = dict(task="keep", episodes=(3,), steps=6, settle_steps=2, iterations=3, lr=0.3, resolution=8, threads=1)
+    result = open_loop.main(**run, objective="stillness", out=str(out))
     assert out.exists() and result["objective"] == "stillness"
-    assert len(result["path_after_settling_by_iteration"]) == 2
+    assert len(result["path_after_settling_by_iteration"]) == 4
     assert result["policy_path_after_settling"] == result["path_after_settling_by_iteration"][0]
     assert result["optimised_path_after_settling"][0] >= 0.0
+    straying = open_loop.main(**run, out=str(tmp_path / "keep.json"))
+    assert straying["policy_path_after_settling"] == result["policy_path_after_settling"]  # same start
+    # each objective does better at what it weighs: the path after settling, the distance to the goal
+    assert result["optimised_path_after_settling"][0] < straying["optimised_path_after_settling"][0]
+    assert straying["optimised_max_distance"][0] < result["optimised_max_distance"][0]

@@ -94,6 +94,20 @@ def test_spheres_that_cannot_be_placed_apart_are_an_error():
         sample_episodes(scenario, 2, torch.Generator().manual_seed(0), sim.SimConfig(sphere_radius=25.0))
 
 
+def test_evaluation_episodes_are_those_every_committed_result_was_measured_on():
+    # Sums of the seeded evaluation draws (models.evaluate.EVAL_SEED), recorded from the draws behind results/:
+    # a change to sample_episodes must not move them, or no evaluation compares with the earlier ones.
+    from models.evaluate import EVAL_SEED
+
+    for name, positions_sum, wind_sum in (
+        ("move_wind", 11017.32242760824, 64.16137816256867),
+        ("two_objects", 22241.29024624088, 0.0),
+    ):
+        e = sample_episodes(get_task(name).eval, 100, torch.Generator().manual_seed(EVAL_SEED))
+        assert e.positions.sum().item() == pytest.approx(positions_sum, rel=1e-12)
+        assert e.wind.abs().sum().item() == pytest.approx(wind_sum, rel=1e-12)
+
+
 def test_seeded_and_reproducible():
     a, b, c = draw("move_wind", seed=3), draw("move_wind", seed=3), draw("move_wind", seed=4)
     assert torch.equal(a.positions, b.positions) and torch.equal(a.wind, b.wind)
