@@ -167,10 +167,12 @@ def two_objects_failures(
 ) -> dict:
     """How two-objects episodes fail: of the episodes in which not both spheres end on their side, the shares in
     which one of them does, in which the spheres touched (centres within 2 radii + `tolerance` at some step),
-    in which a sphere left short of its side ends in the air (more than `tolerance` above resting height) and
-    in which a sphere rose above `goal_top` (the top of the goal box) at some step.
+    in which a sphere left short of its side ends in the air (more than `tolerance` above resting height), in
+    which a sphere rose above `goal_top` (the top of the goal box) at some step, and in which a sphere ends on
+    the other's side (carried across with it, x >= 85 for sphere 1 or x <= 15 for sphere 2).
 
-    Returns {"episodes": n, "one_on_its_side": ..., "touched": ..., "short_one_in_the_air": ..., "rose": ...},
+    Returns {"episodes": n, "one_on_its_side": ..., "touched": ..., "short_one_in_the_air": ..., "rose": ...,
+    "wrong_side": ...},
     plus "touched" and "rose" over all episodes as "touched_all" and "rose_all"; n = 0 gives only
     {"episodes": 0, "touched_all": ..., "rose_all": ...}.
     """
@@ -188,12 +190,15 @@ def two_objects_failures(
         return result
     in_the_air = positions[:, -1, :, 2] > sphere_radius + tolerance  # [B, 2]
     short_in_the_air = (in_the_air & ~sides).any(dim=1)
+    final_x = positions[:, -1, :, 0]  # [B, 2]
+    wrong_side = (final_x[:, 0] >= RIGHT_SIDE) | (final_x[:, 1] <= LEFT_SIDE)
     return {
         **result,
         "one_on_its_side": sides[failed].any(dim=1).double().mean().item(),
         "touched": touched[failed].double().mean().item(),
         "short_one_in_the_air": short_in_the_air[failed].double().mean().item(),
         "rose": rose[failed].double().mean().item(),
+        "wrong_side": wrong_side[failed].double().mean().item(),
     }
 
 

@@ -58,7 +58,7 @@ def test_two_objects_sides():
     assert metrics.on_its_side(positions).tolist() == [[True, True], [True, False], [False, True]]
 
 
-def test_two_objects_failures_tell_collisions_and_stranded_spheres_apart():
+def test_two_objects_failures_tell_collisions_stranded_and_carried_spheres_apart():
     positions = torch.zeros(3, 3, 2, 3, dtype=torch.float64)  # B=3, T+1=3, K=2
     positions[..., 2] = 10.0  # resting on the table
     positions[:, :, 0, 0], positions[:, :, 1, 0] = 30.0, 70.0  # 40 apart
@@ -67,10 +67,11 @@ def test_two_objects_failures_tell_collisions_and_stranded_spheres_apart():
     positions[1, -1, 0, 0] = 40.0
     positions[2, -1, 1] = torch.tensor([60.0, 0.0, 35.0])  # episode 2: sphere 2 ends short, held in the air
     positions[2, 1, 1, 2] = 55.0  # ... after rising above the goals' top (50) on the way
+    positions[2, -1, 0, 0] = 90.0  # ... and sphere 1 ends on sphere 2's side
     failures = metrics.two_objects_failures(positions)
     assert failures == {
         "episodes": 2, "touched_all": pytest.approx(1 / 3), "rose_all": pytest.approx(1 / 3),
-        "one_on_its_side": 1.0, "touched": 0.5, "short_one_in_the_air": 0.5, "rose": 0.5,
+        "one_on_its_side": 0.5, "touched": 0.5, "short_one_in_the_air": 0.5, "rose": 0.5, "wrong_side": 0.5,
     }  # fmt: skip
     assert metrics.two_objects_failures(positions[:1]) == {"episodes": 0, "touched_all": 0.0, "rose_all": 0.0}
     summary = metrics.summarise(positions, torch.zeros(3, 2, 3), torch.zeros(3, 2, 8, 8), "two_objects")
