@@ -29,6 +29,12 @@ speed uniform in [0, S] units per time (not in the paper; 0 by default): the kee
 goal it has held for hundreds of steps (README, Results), but its windows mostly start with a sphere already
 held in developed plumes, so little in them teaches a recovery; after a push every window is one. Measured,
 it made keep hold fewer (README, Results).
+`--goal-error side` (two objects only; not in the paper) replaces |x_k - g|^2 in both distance terms by the
+square of how far a sphere still stands from beyond its side line, max(x - (15 - m), 0) for the sphere whose goal
+is left and max((85 + m) - x, 0) for the other, m = `--side-margin`: the task counts only whether each sphere
+ends on its side (models.metrics.on_its_side), and its goals lie off the table, where no jet reaches, so the
+squared distance keeps asking for a delivered sphere to be held at a point it cannot be held at, while the other
+still needs pushing.
 `--recompute-physics` stores only each backpropagated step's input state and reruns the simulator step in the
 backward pass (activation checkpointing): longer windows and batches fit in memory for one more simulator
 forward per backpropagated step.
@@ -56,6 +62,7 @@ from tqdm import tqdm
 import sim
 from models import pretrained
 from models.controller import ControllerConfig, RecurrentConvController
+from models.metrics import LEFT_SIDE, RIGHT_SIDE
 from models.pretrained import sim_mismatch
 from models.symmetry import SymmetrisedPolicy, task_symmetries
 from models.tasks import Scenario, get_task, pushed, random_pushes, sample_episodes
@@ -86,6 +93,8 @@ class TrainConfig:
     stillness: float = 0.0  # weight sigma of (1/N) sum_k max(1 - |x_k - g| / stillness_radius, 0) |v_k|^2
     stillness_radius: float = 10.0  # distance from the goal, units, within which the stillness term counts
     stillness_norm: Literal["squared", "absolute"] = "squared"  # weigh |v_k|^2, or |v_k| (the path length)
+    goal_error: Literal["distance", "side"] = "distance"  # |x - g|^2 (paper), or two objects' shortfall of its side
+    side_margin: float = 5.0  # goal_error "side": a sphere counts as delivered this far past its side line, units
     kick_speed: float = 0.0  # > 0: push each sphere at the window's start, random direction, speed in [0, this]
     episodes: str = "train"  # "train": the task's training mix of starts and winds; "eval": its evaluated
     high_goal_share: float | None = None  # share of episodes with goal z in the upper half; None: the task's (0)
@@ -102,6 +111,17 @@ class TrainConfig:
     export: str | None = None  # also save the policy to models/pretrained/<export>/ at every checkpoint
     progress: bool = True  # tqdm progress bar (rank 0)
     controller: ControllerConfig = dataclasses.field(default_factory=ControllerConfig)  # architecture
+
+
+def squared_goal_error(positions: torch.Tensor, goals: torch.Tensor, cfg: TrainConfig) -> torch.Tensor:
+    """[B, K]: each sphere's squared error, |x - g|^2 for positions and goals [B, K, 3], or (cfg.goal_error
+    "side") the square of how far it stands short of cfg.side_margin past its side line: the line at x =
+    LEFT_SIDE for a goal left of the table's centre line (x = (LEFT_SIDE + RIGHT_SIDE) / 2), RIGHT_SIDE otherwise."""
+    if cfg.goal_error == "distance":
+        return ((positions - goals) ** 2).sum(dim=-1)
+    x, left = positions[..., 0], goals[..., 0] < (LEFT_SIDE + RIGHT_SIDE) / 2
+    shortfall = torch.where(left, x - (LEFT_SIDE - cfg.side_margin), (RIGHT_SIDE + cfg.side_margin) - x)
+    return torch.relu(shortfall) ** 2
 
 
 def _episode_loss(policy, world: sim.World, scenario: Scenario, cfg: TrainConfig, beta: float, generator, device):
@@ -130,7 +150,7 @@ def _episode_loss(policy, world: sim.World, scenario: Scenario, cfg: TrainConfig
         state = pushed(state, random_pushes(state.velocities.shape[:2], 0.0, cfg.kick_speed, generator))
 
     window = min(cfg.backprop_steps, steps)
-    path = torch.zeros(cfg.batch_size, device=device, dtype=dtype)  # sum_k |x_k - g|^2, [B]
+    path = torch.zeros(cfg.batch_size, device=device, dtype=dtype)  # sum_k |x_k - g|^2 (or the side error), [B]
     energy = torch.zeros_like(path)  # sum_k |u_k|^2 or sum_k |u_k|_1 (cfg.energy_norm), [B]
     volume = torch.zeros_like(path)  # sum_k mean(u_k), [B]
     change = torch.zeros_like(path)  # sum_k |u_k - u_{k-1}|^2, [B]
@@ -143,7 +163,7 @@ def _episode_loss(policy, world: sim.World, scenario: Scenario, cfg: TrainConfig
         # Only the simulator step is recomputed: DDP's forward must not rerun inside the backward pass.
         state = advance(world, state, outputs, recompute=cfg.recompute_physics)
         squared = ((state.positions - goals) ** 2).sum(dim=-1)  # [B, K]
-        path = path + squared.sum(dim=1)
+        path = path + squared_goal_error(state.positions, goals, cfg).sum(dim=1)
         if cfg.excursion > 0:  # the clamp keeps the norm's gradient finite at the goal itself
             beyond = torch.relu(squared.clamp_min(1e-12).sqrt() - cfg.excursion_radius)
             excursion = excursion + (beyond**2).sum(dim=1)
@@ -160,7 +180,7 @@ def _episode_loss(policy, world: sim.World, scenario: Scenario, cfg: TrainConfig
             change_mean = change_mean + difference.detach().abs().mean(dim=(1, 2))
             changes += 1
         previous = outputs
-    final = ((state.positions - goals) ** 2).sum(dim=(1, 2))  # [B]
+    final = squared_goal_error(state.positions, goals, cfg).sum(dim=1)  # [B]
     shaping = cfg.excursion * excursion + cfg.stillness * motion
     loss = (final + (path + shaping) / window + beta * energy + cfg.smoothness * change).mean()
     return loss, (state.positions - goals).detach().norm(dim=-1), volume / window, change_mean / max(changes, 1)
@@ -307,6 +327,12 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
     cfg = config if checkpoint is None else _resumed_config(checkpoint, config, task, checkpoint_path)
     if not cfg.min_steps <= cfg.max_steps or cfg.backprop_steps < 1 or cfg.backprop_steps > cfg.min_steps:
         raise ValueError("need 1 <= backprop_steps <= min_steps <= max_steps")
+    if cfg.goal_error not in ("distance", "side"):
+        raise ValueError(f"goal_error must be 'distance' or 'side', got '{cfg.goal_error}'")
+    if cfg.goal_error == "side" and spec.kind != "two_objects":
+        raise ValueError(f"goal_error 'side' needs the two_objects task (each sphere to its side), not '{task}'")
+    if not cfg.side_margin >= 0:
+        raise ValueError(f"side_margin must be >= 0, got {cfg.side_margin}")
     for norm in ("energy_norm", "stillness_norm"):
         if getattr(cfg, norm) not in ("squared", "absolute"):
             raise ValueError(f"{norm} must be 'squared' or 'absolute', got '{getattr(cfg, norm)}'")
@@ -442,6 +468,7 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
                             "stillness": [cfg.stillness, cfg.stillness_radius],
                             "stillness_norm": cfg.stillness_norm,
                             "kick_speed": cfg.kick_speed,
+                            "goal_error": [cfg.goal_error, cfg.side_margin],
                             "lr": cfg.lr,
                             "lr_final": cfg.lr_final,
                             "init_from": init_from,

@@ -159,8 +159,9 @@ def test_recomputing_the_physics_in_backward_gives_the_same_gradients():
 def _shaped_loss(task: str, **shaping) -> float:
     """One seeded episode's loss under a fixed random policy at 8^3, with the given TrainConfig shaping terms."""
     torch.manual_seed(0)
-    policy = RecurrentConvController(ControllerConfig()).eval()
-    world = sim.World(sim.SimConfig(resolution=8, smoke=False), batch_size=2)
+    spheres = get_task(task).eval.num_spheres
+    policy = RecurrentConvController(ControllerConfig(num_spheres=spheres)).eval()
+    world = sim.World(sim.SimConfig(resolution=8, smoke=False), batch_size=2, num_spheres=spheres)
     cfg = train.TrainConfig(**{**TINY, **shaping})
     generator = torch.Generator().manual_seed(5)
     with torch.no_grad():
@@ -214,6 +215,21 @@ def test_kick_changes_the_window_seeded():
     assert _shaped_loss("keep", kick_speed=0.5) == _shaped_loss("keep", kick_speed=0.5)  # seeded
     with pytest.raises(ValueError, match="kick_speed must be >= 0"):
         train.main("keep", train.TrainConfig(kick_speed=-1.0, **TINY))
+
+
+def test_side_goal_error_counts_only_the_way_left_to_each_spheres_side():
+    goals = torch.tensor([[[-10.0, 50.0, 20.0], [110.0, 50.0, 20.0]]]).expand(2, 2, 3)
+    positions = torch.tensor([[[5.0, 0.0, 90.0], [95.0, 99.0, 10.0]], [[30.0, 50.0, 20.0], [60.0, 50.0, 20.0]]])
+    side = train.squared_goal_error(positions, goals, train.TrainConfig(goal_error="side", side_margin=5.0))
+    # past the lines at x = 10 and 90 nothing counts, whatever the height; short of them only x does
+    assert side.tolist() == [[0.0, 0.0], [400.0, 900.0]]
+    distance = train.squared_goal_error(positions, goals, train.TrainConfig())
+    assert distance[1].tolist() == [40.0**2, 50.0**2]
+    assert _shaped_loss("two_objects", goal_error="side") < _shaped_loss("two_objects")
+    with pytest.raises(ValueError, match="goal_error 'side' needs the two_objects task"):
+        train.main("move", train.TrainConfig(goal_error="side", **TINY))
+    with pytest.raises(ValueError, match="side_margin must be >= 0"):
+        train.main("two_objects", train.TrainConfig(goal_error="side", side_margin=-1.0, **TINY))
 
 
 def test_high_goal_share_overrides_the_task_mix(tmp_path, monkeypatch):
