@@ -7,9 +7,11 @@ Each iteration draws a batch of episodes (models.tasks), runs an episode of rand
 [min_steps, max_steps] under the policy, the first steps without gradients, and backpropagates the loss of
 eq. (loss) through the last `backprop_steps` (truncated BPTT):
 
-    L = |x_N - g|^2 + alpha * sum_k |x_k - g|^2 + beta * sum_k |u_k|^2,   alpha = 1 / N,
+    L = |x_N - g|^2 + alpha * sum_k |x_k - g|^2 + beta * sum_k |u_k|^2,   alpha = w / N, w = 1,
 
 summed over spheres, averaged over the batch, k running over the backpropagated window of N steps.
+`--path-weight w` sets the running term's weight (not in the paper, whose w is 1): with w > 1 a window's mean
+error weighs more than its last step's, so a sphere delivered sooner scores better than one delivered at the end.
 `--energy-norm absolute` replaces the energy term by beta * sum_k sum_i u_k,i (not in the paper): the outputs
 are >= 0, so this is the emitted volume itself, and unlike the square it does not spare weak jets: most of a
 move policy's volume comes from jets far from its sphere (metrics.volume_share_by_tile_distance).
@@ -95,6 +97,7 @@ class TrainConfig:
     stillness_norm: Literal["squared", "absolute"] = "squared"  # weigh |v_k|^2, or |v_k| (the path length)
     goal_error: Literal["distance", "side"] = "distance"  # |x - g|^2 (paper), or two objects' shortfall of its side
     side_margin: float = 5.0  # goal_error "side": a sphere counts as delivered this far past its side line, units
+    path_weight: float = 1.0  # w in alpha = w / N, the running error term's weight (the paper's w = 1)
     kick_speed: float = 0.0  # > 0: push each sphere at the window's start, random direction, speed in [0, this]
     episodes: str = "train"  # "train": the task's training mix of starts and winds; "eval": its evaluated
     high_goal_share: float | None = None  # share of episodes with goal z in the upper half; None: the task's (0)
@@ -182,7 +185,7 @@ def _episode_loss(policy, world: sim.World, scenario: Scenario, cfg: TrainConfig
         previous = outputs
     final = squared_goal_error(state.positions, goals, cfg).sum(dim=1)  # [B]
     shaping = cfg.excursion * excursion + cfg.stillness * motion
-    loss = (final + (path + shaping) / window + beta * energy + cfg.smoothness * change).mean()
+    loss = (final + (cfg.path_weight * path + shaping) / window + beta * energy + cfg.smoothness * change).mean()
     return loss, (state.positions - goals).detach().norm(dim=-1), volume / window, change_mean / max(changes, 1)
 
 
@@ -333,6 +336,8 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
         raise ValueError(f"goal_error 'side' needs the two_objects task (each sphere to its side), not '{task}'")
     if not cfg.side_margin >= 0:
         raise ValueError(f"side_margin must be >= 0, got {cfg.side_margin}")
+    if not cfg.path_weight >= 0:
+        raise ValueError(f"path_weight must be >= 0, got {cfg.path_weight}")
     for norm in ("energy_norm", "stillness_norm"):
         if getattr(cfg, norm) not in ("squared", "absolute"):
             raise ValueError(f"{norm} must be 'squared' or 'absolute', got '{getattr(cfg, norm)}'")
@@ -469,6 +474,7 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
                             "stillness_norm": cfg.stillness_norm,
                             "kick_speed": cfg.kick_speed,
                             "goal_error": [cfg.goal_error, cfg.side_margin],
+                            "path_weight": cfg.path_weight,
                             "lr": cfg.lr,
                             "lr_final": cfg.lr_final,
                             "init_from": init_from,

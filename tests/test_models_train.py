@@ -232,6 +232,17 @@ def test_side_goal_error_counts_only_the_way_left_to_each_spheres_side():
         train.main("two_objects", train.TrainConfig(goal_error="side", side_margin=-1.0, **TINY))
 
 
+def test_path_weight_scales_only_the_running_error_term():
+    def loss(weight):  # move starts on the table, far from the goal: every step's error counts
+        return _shaped_loss("move", path_weight=weight)
+
+    without, once, twice = loss(0.0), loss(1.0), loss(2.0)
+    assert without < once < twice
+    assert twice - once == pytest.approx(once - without, rel=1e-4)
+    with pytest.raises(ValueError, match="path_weight must be >= 0"):
+        train.main("move", train.TrainConfig(path_weight=-1.0, **TINY))
+
+
 def test_high_goal_share_overrides_the_task_mix(tmp_path, monkeypatch):
     drawn = []
 
