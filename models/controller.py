@@ -94,6 +94,22 @@ class RecurrentConvController(nn.Module):
         self.hidden_head = nn.Conv2d(c.feature_channels, c.hidden_channels, kernel_size=1)
         self.hidden_dropout = nn.Dropout(c.dropout)
 
+    def load_shallower(self, source: RecurrentConvController) -> None:
+        """Take over the weights of a policy with fewer residual blocks and otherwise the same weight shapes.
+
+        The blocks beyond the source's come after them with their convolutions zeroed, so each is the identity
+        and this policy gives the source's outputs until training moves them: a deeper policy (each block sees
+        one tile further) can be fine-tuned from a trained one instead of trained from scratch.
+        """
+        if source.config.depth > self.config.depth:
+            raise ValueError(f"source has {source.config.depth} blocks, more than this policy's {self.config.depth}")
+        for block in self.blocks[source.config.depth :]:
+            nn.init.zeros_(block.conv.weight)
+            nn.init.zeros_(block.conv.bias)
+        own = self.state_dict()
+        own.update(source.state_dict())
+        self.load_state_dict(own)
+
     def initial_hidden(self, batch_size: int, device=None, dtype=None) -> torch.Tensor:
         """h_0: [batch_size, M_h, G, G], every element 1/sqrt(M_h)."""
         param = self.stem.weight

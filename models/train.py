@@ -370,13 +370,14 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
         source = pretrained.load_pretrained(init_from)
         if isinstance(source, SymmetrisedPolicy):  # fine-tune the weights its averaged copies share
             source = source.policy
-        if _with_changeable_fields(source.config, cfg.controller) != cfg.controller:
+        deepened = dataclasses.replace(source.config, depth=max(source.config.depth, cfg.controller.depth))
+        if _with_changeable_fields(deepened, cfg.controller) != cfg.controller:
             changeable = ", ".join(OBSERVATION_GAINS + WEIGHTLESS_FIELDS)
             raise ValueError(
                 f"--init-from {init_from}: its controller config {source.config} differs from "
-                f"this run's {cfg.controller} (only {changeable} may differ)"
+                f"this run's {cfg.controller} (only {changeable} may differ, and depth may grow)"
             )
-        policy.load_state_dict(source.state_dict())
+        policy.load_shallower(source)
     policy.to(device).train()
     optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.lr)
     start = 0

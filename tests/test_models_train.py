@@ -313,6 +313,30 @@ def test_init_from_carries_the_weights_over_a_changed_observation_gain_dropout_a
         train.main("move", train.TrainConfig(run_dir=str(tmp_path / "x"), controller=ControllerConfig(depth=2), **tiny))
 
 
+def test_init_from_a_shallower_policy_starts_from_its_outputs(tmp_path):
+    torch.manual_seed(6)
+    source = RecurrentConvController(ControllerConfig(depth=2))
+    pretrained.save_policy(source, tmp_path / "source")
+    tiny = {**TINY, "init_from": str(tmp_path / "source"), "lr": 0.0, "iterations": 1}
+    train.main("move", train.TrainConfig(run_dir=str(tmp_path / "deep"), controller=ControllerConfig(depth=4), **tiny))
+    deeper = RecurrentConvController(ControllerConfig(depth=4))
+    deeper.load_state_dict(torch.load(tmp_path / "deep" / "checkpoint.pt", weights_only=True)["policy"])
+    assert deeper.blocks[3].conv.weight.abs().sum() == 0
+    source.eval(), deeper.eval()
+    positions = torch.tensor([[[30.0, 60.0, 25.0]]])
+    velocities = torch.tensor([[[0.3, -0.2, 0.1]]])
+    goals = torch.tensor([[[55.0, 40.0, 30.0]]])
+    h = source.initial_hidden(1)
+    for _ in range(3):
+        expected, h_expected = source(positions, velocities, goals, h)
+        outputs, h = deeper(positions, velocities, goals, h)
+        torch.testing.assert_close(outputs, expected)
+        torch.testing.assert_close(h, h_expected)
+        positions = positions + velocities
+    with pytest.raises(ValueError, match="depth may grow"):
+        train.main("move", train.TrainConfig(run_dir=str(tmp_path / "x"), controller=ControllerConfig(depth=1), **tiny))
+
+
 def test_resume_rejects_a_corrupt_checkpoint(tmp_path):
     (tmp_path / "checkpoint.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match="checkpoint.pt is corrupt"):
