@@ -10,6 +10,7 @@ deviation over time, histograms of the final distance and of the path excess).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import pathlib
 import time
@@ -43,12 +44,30 @@ def start_state(world: sim.World, episodes) -> sim.SimState:
     )
 
 
+def calmed(world: sim.World, state: sim.SimState) -> sim.SimState:
+    """The state with its fluid as at a reset (at rest, or moving with the wind), its spheres as they are."""
+    fresh = world.reset(positions=state.positions, velocities=state.velocities, wind=state.wind)
+    return dataclasses.replace(fresh, step=state.step)
+
+
 @torch.no_grad()
-def rollout(policy, world: sim.World, episodes, steps: int, progress: bool = False, push=None, push_step: int = 0):
+def rollout(
+    policy,
+    world: sim.World,
+    episodes,
+    steps: int,
+    progress: bool = False,
+    push=None,
+    push_step: int = 0,
+    calm_step: int | None = None,
+    forget_step: int | None = None,
+):
     """Run B episodes for `steps` steps. Returns positions [B, T+1, K, 3] and outputs [B, T, G, G].
 
     push: None, or velocity kicks [B, K, 3] (models.tasks.random_pushes) added to the spheres before step
-    `push_step`.
+    `push_step`. calm_step: before this step the fluid is set at rest (`calmed`); forget_step: before this step
+    the policy's hidden state is reset to its initial value. Both are diagnostics: does a failure lie in the
+    fluid the policy cannot see, or in what the policy remembers?
     """
     goals = episodes.goals.to(world.device, world.dtype)
     state = start_state(world, episodes)
@@ -57,6 +76,10 @@ def rollout(policy, world: sim.World, episodes, steps: int, progress: bool = Fal
     for step in tqdm(range(steps), disable=not progress, mininterval=5.0, leave=False):
         if push is not None and step == push_step:
             state = pushed(state, push)
+        if step == calm_step:
+            state = calmed(world, state)
+        if step == forget_step:
+            h = policy.initial_hidden(world.batch_size)
         u, h = policy(state.positions, state.velocities, goals, h)
         state = world.step(state, u)
         positions.append(state.positions)
@@ -149,6 +172,8 @@ def main(
     emitter_reach_ramp: float | None = None,
     push_speed: float = 0.0,
     push_step: int = 300,
+    calm_step: int | None = None,
+    forget_step: int | None = None,
 ) -> dict:
     """Evaluate a policy on a task and write results/<task>/metrics.json and figures.
 
@@ -174,12 +199,19 @@ def main(
         push_speed: > 0: before step `push_step` add to every sphere's velocity a push of this speed (units per
             time) in a seeded random direction (models.tasks.random_pushes): does the policy recover?
         push_step: the step of the push.
+        calm_step: before this step set every episode's fluid at rest, the spheres as they are (a diagnostic:
+            does the policy fail because of a flow it cannot see?); None: never.
+        forget_step: before this step reset the policy's hidden state to its initial value (a diagnostic:
+            does it fail because of what it remembers?); None: never.
     """
     spec = get_task(task)
     if not push_speed >= 0:
         raise ValueError(f"push_speed must be >= 0, got {push_speed}")
     if push_speed > 0 and not 0 <= push_step < max(steps, long_steps):
         raise ValueError(f"push_step must be in [0, {max(steps, long_steps)}), got {push_step}")
+    for name, value in (("calm_step", calm_step), ("forget_step", forget_step)):
+        if value is not None and not 0 <= value < max(steps, long_steps):
+            raise ValueError(f"{name} must be in [0, {max(steps, long_steps)}) or None, got {value}")
     torch.set_num_threads(threads)
     net = load_pretrained(policy or spec.policy, device=device)
     if net.config.num_spheres != spec.eval.num_spheres:
@@ -214,7 +246,9 @@ def main(
         chunk = drawn.select(slice(start, start + batch_size))
         world = sim.World(cfg, batch_size=chunk.positions.shape[0], num_spheres=spec.eval.num_spheres, device=device)
         chunk_pushes = pushes[start : start + batch_size] if push_speed > 0 else None
-        p, u = rollout(net, world, chunk, total, progress=progress, push=chunk_pushes, push_step=push_step)
+        p, u = rollout(
+            net, world, chunk, total, progress, chunk_pushes, push_step, calm_step=calm_step, forget_step=forget_step
+        )
         positions.append(p)
         outputs.append(u)
     positions, outputs = torch.cat(positions).double(), torch.cat(outputs).double()
@@ -229,6 +263,8 @@ def main(
         "seed": seed,
         "min_goal_height": min_goal_height,
         "push": {"speed": push_speed, "step": push_step} if push_speed > 0 else None,
+        "calm_step": calm_step,
+        "forget_step": forget_step,
         "emitter_reach": [net.config.emitter_reach, net.config.emitter_reach_ramp],
         "wall_seconds": round(time.monotonic() - began, 1),
         "sim_mismatch": mismatch,

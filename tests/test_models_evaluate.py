@@ -123,3 +123,31 @@ def test_a_push_changes_the_episodes_only_from_its_step(policy_dir, tmp_path):
         run(policy_dir, tmp_path / "late", long_steps=0, push_speed=1.0, push_step=10)
     with pytest.raises(ValueError, match="push_speed must be >= 0"):
         run(policy_dir, tmp_path / "bad", long_steps=0, push_speed=-1.0)
+
+
+def test_calming_the_fluid_or_resetting_the_hidden_state_changes_the_episodes_only_from_its_step(policy_dir, tmp_path):
+    policy = models.load_pretrained(policy_dir)
+    drawn = sample_episodes(get_task("move").eval, 3, torch.Generator().manual_seed(2))
+    world = sim.World(sim.SimConfig(resolution=8, smoke=False), batch_size=3)
+    plain, plain_outputs = evaluate.rollout(policy, world, drawn, 12)
+    calm, calm_outputs = evaluate.rollout(policy, world, drawn, 12, calm_step=6)
+    forget, forget_outputs = evaluate.rollout(policy, world, drawn, 12, forget_step=6)
+    for changed, outputs in ((calm, calm_outputs), (forget, forget_outputs)):
+        torch.testing.assert_close(changed[:, :7], plain[:, :7])
+        torch.testing.assert_close(outputs[:, :6], plain_outputs[:, :6])
+        assert not torch.allclose(changed[:, 12], plain[:, 12])
+    # The policy sees only the spheres, so its first output after the fluid is calmed is the plain one's.
+    torch.testing.assert_close(calm_outputs[:, 6], plain_outputs[:, 6])
+    assert not torch.allclose(forget_outputs[:, 6], plain_outputs[:, 6])
+
+    state = evaluate.start_state(world, drawn)
+    state = world.step(state, torch.ones(3, 8, 8))
+    still = evaluate.calmed(world, state)
+    assert still.step == state.step and torch.equal(still.positions, state.positions)
+    assert still.velocity_z.abs().max() == 0 and state.velocity_z.abs().max() > 0
+
+    result = run(policy_dir, tmp_path / "calm", long_steps=0, calm_step=5, forget_step=7)
+    assert result["calm_step"] == 5 and result["forget_step"] == 7
+    for name in ("calm_step", "forget_step"):
+        with pytest.raises(ValueError, match=f"{name} must be in"):
+            run(policy_dir, tmp_path / "late", long_steps=0, **{name: 10})
