@@ -322,7 +322,8 @@ def test_init_from_a_shallower_policy_starts_from_its_outputs(tmp_path):
     deeper = RecurrentConvController(ControllerConfig(depth=4))
     deeper.load_state_dict(torch.load(tmp_path / "deep" / "checkpoint.pt", weights_only=True)["policy"])
     assert deeper.blocks[3].conv.weight.abs().sum() == 0
-    source.eval(), deeper.eval()
+    source.eval()
+    deeper.eval()
     positions = torch.tensor([[[30.0, 60.0, 25.0]]])
     velocities = torch.tensor([[[0.3, -0.2, 0.1]]])
     goals = torch.tensor([[[55.0, 40.0, 30.0]]])
