@@ -358,6 +358,11 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
         scenario = dataclasses.replace(scenario, crossed_share=cfg.crossed_share)
     if cfg.controller.num_spheres != scenario.num_spheres:
         cfg = dataclasses.replace(cfg, controller=dataclasses.replace(cfg.controller, num_spheres=scenario.num_spheres))
+    if not config.resume and checkpoint_path.exists():  # a fresh run would overwrite it, log and export included
+        raise ValueError(
+            f"{run_dir} holds a run already ({checkpoint_path}): pass --resume to continue it, or choose another "
+            "--run-dir"
+        )
     rank, world_size = _distributed()
     device = _resolve_device(cfg.device, rank)
     torch.set_num_threads(cfg.threads)

@@ -338,6 +338,14 @@ def test_init_from_a_shallower_policy_starts_from_its_outputs(tmp_path):
         train.main("move", train.TrainConfig(run_dir=str(tmp_path / "x"), controller=ControllerConfig(depth=1), **tiny))
 
 
+def test_a_fresh_run_refuses_a_run_directory_that_holds_a_run(tmp_path):
+    train.main("move", train.TrainConfig(iterations=1, run_dir=str(tmp_path), **TINY))
+    before = (tmp_path / "checkpoint.pt").read_bytes(), (tmp_path / "metrics.jsonl").read_text()
+    with pytest.raises(ValueError, match="holds a run already.*--resume"):
+        train.main("move", train.TrainConfig(iterations=2, run_dir=str(tmp_path), **TINY))
+    assert ((tmp_path / "checkpoint.pt").read_bytes(), (tmp_path / "metrics.jsonl").read_text()) == before
+
+
 def test_resume_rejects_a_corrupt_checkpoint(tmp_path):
     (tmp_path / "checkpoint.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match="checkpoint.pt is corrupt"):
