@@ -246,8 +246,17 @@ def main(
         chunk = drawn.select(slice(start, start + batch_size))
         world = sim.World(cfg, batch_size=chunk.positions.shape[0], num_spheres=spec.eval.num_spheres, device=device)
         chunk_pushes = pushes[start : start + batch_size] if push_speed > 0 else None
-        resets = dict(calm_step=calm_step, forget_step=forget_step)
-        p, u = rollout(net, world, chunk, total, progress=progress, push=chunk_pushes, push_step=push_step, **resets)
+        p, u = rollout(
+            net,
+            world,
+            chunk,
+            total,
+            progress=progress,
+            push=chunk_pushes,
+            push_step=push_step,
+            calm_step=calm_step,
+            forget_step=forget_step,
+        )
         positions.append(p)
         outputs.append(u)
     positions, outputs = torch.cat(positions).double(), torch.cat(outputs).double()
