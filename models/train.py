@@ -37,6 +37,11 @@ is left and max((85 + m) - x, 0) for the other, m = `--side-margin`: the task co
 ends on its side (models.metrics.on_its_side), and its goals lie off the table, where no jet reaches, so the
 squared distance keeps asking for a delivered sphere to be held at a point it cannot be held at, while the other
 still needs pushing.
+`--start-pool P --pool-share s` (not in the paper): in a share s of the iterations, every episode is a state drawn
+from the file P (models.start_pool: fluid, spheres, wind and goals, taken from a policy's own unfinished
+episodes) followed by one backpropagated window, without a warm-up; the policy's hidden state starts afresh
+there. The two_objects policy fails in the flow its own first steps leave behind, which few ordinary windows
+start in.
 `--recompute-physics` stores only each backpropagated step's input state and reruns the simulator step in the
 backward pass (activation checkpointing): longer windows and batches fit in memory for one more simulator
 forward per backpropagated step.
@@ -62,7 +67,7 @@ import tyro
 from tqdm import tqdm
 
 import sim
-from models import pretrained
+from models import pretrained, start_pool
 from models.controller import ControllerConfig, RecurrentConvController
 from models.metrics import LEFT_SIDE, RIGHT_SIDE
 from models.pretrained import sim_mismatch
@@ -99,6 +104,8 @@ class TrainConfig:
     side_margin: float = 5.0  # goal_error "side": a sphere counts as delivered this far past its side line, units
     path_weight: float = 1.0  # w in alpha = w / N, the running error term's weight (the paper's w = 1)
     kick_speed: float = 0.0  # > 0: push each sphere at the window's start, random direction, speed in [0, this]
+    start_pool: str | None = None  # models.start_pool file whose states start a share of the episodes
+    pool_share: float = 0.5  # share of iterations whose episodes all start from start_pool (window only)
     episodes: str = "train"  # "train": the task's training mix of starts and winds; "eval": its evaluated
     high_goal_share: float | None = None  # share of episodes with goal z in the upper half; None: the task's (0)
     crossed_share: float | None = None  # two objects: share of starts with sphere 1 right of sphere 2; None: ~half
@@ -127,19 +134,27 @@ def squared_goal_error(positions: torch.Tensor, goals: torch.Tensor, cfg: TrainC
     return torch.relu(shortfall) ** 2
 
 
-def _episode_loss(policy, world: sim.World, scenario: Scenario, cfg: TrainConfig, beta: float, generator, device):
-    """Run one batch of episodes; returns (loss, final distance [B, K], emitted volume [B], emitter change [B])
+def _episode_loss(
+    policy, world: sim.World, scenario: Scenario, cfg: TrainConfig, beta: float, generator, device, pool=None
+):
+    """Run one batch of episodes (from `pool`, a models.start_pool.StartPool, in a cfg.pool_share of the calls);
+    returns (loss, final distance [B, K], emitted volume [B], emitter change [B])
     for the backpropagated window (the volume: mean emitter output, as models.metrics.emitted_volume; the change:
     mean |u_k - u_{k-1}|, as models.metrics.emitter_change)."""
     dtype = world.dtype
-    episodes = sample_episodes(scenario, cfg.batch_size, generator, world.cfg)
-    steps = int(torch.randint(cfg.min_steps, cfg.max_steps + 1, (1,), generator=generator))
-    goals = episodes.goals.to(device, dtype)
-    state = world.reset(
-        positions=episodes.positions.to(device, dtype),
-        velocities=episodes.velocities.to(device, dtype),
-        wind=episodes.wind.to(device, dtype),
-    )
+    # Only a run with a pool draws this, so runs without one replay the episodes they always did.
+    if pool is not None and float(torch.rand(1, generator=generator)) < cfg.pool_share:
+        state, goals = pool.start(world, torch.randint(len(pool), (cfg.batch_size,), generator=generator))
+        steps = cfg.backprop_steps
+    else:
+        episodes = sample_episodes(scenario, cfg.batch_size, generator, world.cfg)
+        steps = int(torch.randint(cfg.min_steps, cfg.max_steps + 1, (1,), generator=generator))
+        goals = episodes.goals.to(device, dtype)
+        state = world.reset(
+            positions=episodes.positions.to(device, dtype),
+            velocities=episodes.velocities.to(device, dtype),
+            wind=episodes.wind.to(device, dtype),
+        )
     module = policy.module if hasattr(policy, "module") else policy
     h = module.initial_hidden(cfg.batch_size)  # [B, M_h, G, G]
     previous = None  # the last step's outputs [B, G, G], for the smoothness term
@@ -356,6 +371,19 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
         scenario = dataclasses.replace(scenario, high_goal_share=cfg.high_goal_share)
     if cfg.crossed_share is not None:
         scenario = dataclasses.replace(scenario, crossed_share=cfg.crossed_share)
+    if not 0.0 <= cfg.pool_share <= 1.0:
+        raise ValueError(f"pool_share must be in [0, 1], got {cfg.pool_share}")
+    pool = start_pool.load(cfg.start_pool) if cfg.start_pool else None
+    if pool is not None and {cfg.resolution, cfg.final_resolution} != {pool.resolution}:
+        raise ValueError(
+            f"start pool {cfg.start_pool} holds states at {pool.resolution}^3; train at that resolution "
+            f"(--resolution {pool.resolution} --final-resolution {pool.resolution})"
+        )
+    if pool is not None and pool.positions.shape[1] != scenario.num_spheres:
+        raise ValueError(
+            f"start pool {cfg.start_pool} holds {pool.positions.shape[1]}-sphere states; {task} has "
+            f"{scenario.num_spheres} sphere(s)"
+        )
     if cfg.controller.num_spheres != scenario.num_spheres:
         cfg = dataclasses.replace(cfg, controller=dataclasses.replace(cfg.controller, num_spheres=scenario.num_spheres))
     if not config.resume and checkpoint_path.exists():  # a fresh run would overwrite it, log and export included
@@ -430,7 +458,7 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
             )
         _seed_iteration(cfg.seed, rank, iteration, generator)
         loss, distance, volume, change = _episode_loss(
-            model, worlds[resolution], scenario, cfg, beta, generator, device
+            model, worlds[resolution], scenario, cfg, beta, generator, device, pool
         )
         for group in optimizer.param_groups:
             group["lr"] = learning_rate(cfg, iteration)
@@ -479,6 +507,7 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
                             "stillness": [cfg.stillness, cfg.stillness_radius],
                             "stillness_norm": cfg.stillness_norm,
                             "kick_speed": cfg.kick_speed,
+                            "start_pool": [cfg.start_pool, cfg.pool_share],
                             "goal_error": [cfg.goal_error, cfg.side_margin],
                             "path_weight": cfg.path_weight,
                             "lr": cfg.lr,
