@@ -137,13 +137,12 @@ def squared_goal_error(positions: torch.Tensor, goals: torch.Tensor, cfg: TrainC
 def _episode_loss(
     policy, world: sim.World, scenario: Scenario, cfg: TrainConfig, beta: float, generator, device, pool=None
 ):
-    """Run one batch of episodes (from `pool`, a models.start_pool.StartPool, in a cfg.pool_share of the calls);
-    returns (loss, final distance [B, K], emitted volume [B], emitter change [B])
+    """Run one batch of episodes, drawn from the scenario or, given a models.start_pool.StartPool `pool`, taken
+    from it and run for one window; returns (loss, final distance [B, K], emitted volume [B], emitter change [B])
     for the backpropagated window (the volume: mean emitter output, as models.metrics.emitted_volume; the change:
     mean |u_k - u_{k-1}|, as models.metrics.emitter_change)."""
     dtype = world.dtype
-    # Only a run with a pool draws this, so runs without one replay the episodes they always did.
-    if pool is not None and float(torch.rand(1, generator=generator)) < cfg.pool_share:
+    if pool is not None:
         state, goals = pool.start(world, torch.randint(len(pool), (cfg.batch_size,), generator=generator))
         steps = cfg.backprop_steps
     else:
@@ -457,8 +456,10 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
                 device=device,
             )
         _seed_iteration(cfg.seed, rank, iteration, generator)
+        # Only a run with a pool draws this, so runs without one replay the episodes they always did.
+        from_pool = pool is not None and float(torch.rand(1, generator=generator)) < cfg.pool_share
         loss, distance, volume, change = _episode_loss(
-            model, worlds[resolution], scenario, cfg, beta, generator, device, pool
+            model, worlds[resolution], scenario, cfg, beta, generator, device, pool if from_pool else None
         )
         for group in optimizer.param_groups:
             group["lr"] = learning_rate(cfg, iteration)
@@ -476,6 +477,7 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
             "grad_norm": grad_norm.item(),
             "lr": optimizer.param_groups[0]["lr"],
             "resolution": resolution,
+            "start": "pool" if from_pool else "drawn",  # on rank 0
             "seconds": round(time.monotonic() - began, 3),
         }
         bar.update(1)

@@ -1,6 +1,7 @@
 """Start pools: the states of a policy's own unfinished episodes, saved, loaded and trained from."""
 
 import dataclasses
+import json
 
 import pytest
 import torch
@@ -112,14 +113,14 @@ def test_training_starts_its_episodes_from_the_pool_in_its_share_of_iterations(t
     start_pool.save(pool, path, {})
     world = sim.World(sim.SimConfig(resolution=8, smoke=False), batch_size=2)
     common = dict(resolution=8, final_resolution=8, min_steps=12, max_steps=12, backprop_steps=12, batch_size=2)
-    for share, expect_at_goal in ((1.0, True), (0.0, False)):
-        cfg = train.TrainConfig(start_pool=str(path), pool_share=share, **common)
+    cfg = train.TrainConfig(**common)
+    for pool_given, expect_at_goal in ((True, True), (False, False)):
         generator = torch.Generator().manual_seed(0)
-        loaded = start_pool.load(path)
+        given = start_pool.load(path) if pool_given else None
         _, distance, *_ = train._episode_loss(
-            StillPolicy(), world, get_task("move").train, cfg, 0, generator, "cpu", loaded
+            StillPolicy(), world, get_task("move").train, cfg, 0, generator, "cpu", given
         )
-        assert bool((distance < 0.5).all()) == expect_at_goal, (share, distance)
+        assert bool((distance < 0.5).all()) == expect_at_goal, (pool_given, distance)
     base = dict(common, progress=False, init_from=None, iterations=1)
     with pytest.raises(ValueError, match="holds states at 8\\^3; train at that resolution"):
         train.main("move", train.TrainConfig(start_pool=str(path), **{**base, "resolution": 16}))
@@ -127,5 +128,9 @@ def test_training_starts_its_episodes_from_the_pool_in_its_share_of_iterations(t
         train.main("two_objects", train.TrainConfig(start_pool=str(path), **base))
     with pytest.raises(ValueError, match="pool_share must be in \\[0, 1\\]"):
         train.main("move", train.TrainConfig(start_pool=str(path), pool_share=1.5, **base))
-    train.main("move", train.TrainConfig(start_pool=str(path), pool_share=1.0, run_dir=str(tmp_path / "run"), **base))
-    assert (tmp_path / "run" / "checkpoint.pt").exists()
+    for share, start in ((1.0, "pool"), (0.0, "drawn")):
+        run_dir = tmp_path / f"run{share}"
+        config = dict(base, iterations=2, start_pool=str(path), pool_share=share, run_dir=str(run_dir))
+        train.main("move", train.TrainConfig(**config))
+        log = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+        assert [record["start"] for record in log] == [start, start]
