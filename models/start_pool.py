@@ -11,7 +11,8 @@ spheres, wind, goals) of the policy's own episodes at chosen steps where the tas
 `--start-pool` begins a share of its windows there.
 
 The episodes are drawn from the task's training mix with the pool's own seed, never the evaluation's.
-A pool is a few hundred MB at 32^3 and is rebuilt by its command; it is not committed.
+At 32^3 a state takes 0.4 MB (the README's pool: 338 states, 137 MB), so pools are not committed: their
+command rebuilds them.
 """
 
 from __future__ import annotations
