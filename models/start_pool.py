@@ -11,7 +11,7 @@ spheres, wind, goals) of the policy's own episodes at chosen steps where the tas
 `--start-pool` begins a share of its windows there.
 
 The episodes are drawn from the task's training mix with the pool's own seed, never the evaluation's.
-At 32^3 a state takes 0.4 MB (the README's pool: 338 states, 137 MB), so pools are not committed: their
+At 32^3 a state takes 0.4 MiB (the README's pool: 338 states, 131 MiB), so pools are not committed: their
 command rebuilds them.
 """
 
@@ -20,6 +20,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import pathlib
+import time
 
 import torch
 import tyro
@@ -175,6 +176,7 @@ def main(
     world = sim.World(
         sim.SimConfig(resolution=resolution, smoke=False), batch_size=batch_size, num_spheres=scenario.num_spheres
     )
+    began = time.monotonic()
     generator = torch.Generator().manual_seed(seed)
     drawn = sample_episodes(scenario, episodes, generator, world.cfg)
     pools = [
@@ -197,7 +199,8 @@ def main(
         at = pool.step == step
         solved = pool.solved[at].double().mean().item() if at.any() else float("nan")
         print(f"step {step}: {int(at.sum())} of {episodes} episodes unfinished, {solved:.1%} of them finished later")
-    print(f"saved {len(pool)} states to {out}")
+    size = pathlib.Path(out).stat().st_size / 2**20
+    print(f"saved {len(pool)} states to {out} ({size:.0f} MiB) in {(time.monotonic() - began) / 60:.1f} minutes")
 
 
 if __name__ == "__main__":
