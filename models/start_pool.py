@@ -32,7 +32,6 @@ from models.pretrained import load_pretrained
 from models.tasks import get_task, sample_episodes
 
 STATE_FIELDS = ("positions", "velocities", "velocity_x", "velocity_y", "velocity_z", "wind")  # of sim.SimState
-FIELDS = ("positions", "velocities", "goals", "velocity_x", "velocity_y", "velocity_z", "wind", "step", "solved")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -73,6 +72,9 @@ class StartPool:
         state = world.reset(positions=to_world("positions"), velocities=to_world("velocities"), wind=to_world("wind"))
         fluid = {name: to_world(name) for name in ("velocity_x", "velocity_y", "velocity_z")}
         return dataclasses.replace(state, **fluid), to_world("goals")
+
+
+FIELDS = tuple(field.name for field in dataclasses.fields(StartPool))
 
 
 def unfinished(positions: torch.Tensor, goals: torch.Tensor, kind: str) -> torch.Tensor:

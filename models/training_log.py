@@ -68,6 +68,8 @@ def summarise(records: list[dict], block: int = 100) -> dict:
         "seconds_per_iteration_median": statistics.median(seconds),
         "seconds_per_iteration_mean": statistics.fmean(seconds),
         "total_hours": sum(seconds) / 3600,
+        # models.train --start-pool logs where each of rank 0's iterations started; None for runs without a pool
+        "pool_starts": sum(r["start"] == "pool" for r in records) if any("start" in r for r in records) else None,
         "curve": curve,
     }
 
@@ -100,6 +102,8 @@ def main(run_dir: pathlib.Path = pathlib.Path("runs/move"), block: int = 100, ou
         f"{summary['seconds_per_iteration_median']:.2f} s/iteration (median; mean "
         f"{summary['seconds_per_iteration_mean']:.2f}), {summary['total_hours']:.2f} h in all"
     )
+    if summary["pool_starts"] is not None:
+        print(f"{summary['pool_starts']} of rank 0's {summary['iterations']} iterations started from the start pool")
     print("\n| iterations | final distance, median | mean | emitted volume | emitter change |\n|---|---|---|---|---|")
     for c in summary["curve"]:
         last = c["first_iteration"] + c["iterations"] - 1
