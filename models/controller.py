@@ -3,8 +3,11 @@
 One call is one control step: the spheres' state and goals become 7 maps per sphere on the 8x8 emitter grid
 (models.features), concatenated with the hidden state; a stem convolution and `depth` normalised residual conv
 blocks process them; two 1x1 heads give the 64 emitter outputs (sigmoid, in [0, 1]) and the hidden-state
-update (scaled residual). The controller sees only the spheres' state, never the fluid, so one trained at
-one grid resolution can drive a simulation at another.
+update (scaled residual). With error_maps, 5 more maps per sphere (the goal's offset and the sphere's
+horizontal velocity, at sub-unit resolution) enter through a convolution of their own whose output is added to
+the stem's; it starts at zero, so switching them on for a fine-tune starts from the trained policy's outputs.
+The controller sees only the spheres' state, never the fluid, so one trained at one grid resolution can drive a
+simulation at another.
 """
 
 from __future__ import annotations
@@ -15,7 +18,7 @@ import math
 import torch
 from torch import nn
 
-from models.features import MAPS_PER_SPHERE, FeatureScales, observation_maps, reach_gate
+from models.features import ERROR_MAPS_PER_SPHERE, MAPS_PER_SPHERE, FeatureScales, observation_maps, reach_gate
 
 
 @dataclasses.dataclass(frozen=True)
@@ -33,6 +36,8 @@ class ControllerConfig:
     # sphere (domain units) and off beyond, so that a policy cannot spend fluid far from the spheres; 0: no gate
     emitter_reach: float = 0.0
     emitter_reach_ramp: float = 10.0  # width of the gate's linear ramp from on to off (domain units)
+    # the 5 error maps per sphere (models.features) as a further input, through a convolution of their own
+    error_maps: bool = False
     scales: FeatureScales = dataclasses.field(default_factory=FeatureScales)  # observation geometry/scales
 
     def __post_init__(self) -> None:
@@ -88,21 +93,31 @@ class RecurrentConvController(nn.Module):
         # is where the all-equal initial hidden state (1/sqrt(M_h), not 0) matters.
         self.input_norm = nn.GroupNorm(1, in_channels)
         self.stem = nn.Conv2d(in_channels, c.feature_channels, kernel_size=3, padding=1)
+        if c.error_maps:
+            # Outside the input normalisation, which would rescale the other maps by their presence; zero at
+            # first, so that a policy trained without them keeps its outputs when they are switched on.
+            self.error_stem = nn.Conv2d(ERROR_MAPS_PER_SPHERE * c.num_spheres, c.feature_channels, 3, padding=1)
+            nn.init.zeros_(self.error_stem.weight)
+            nn.init.zeros_(self.error_stem.bias)
         self.blocks = nn.ModuleList(ConvBlock(c.feature_channels, c.norm_groups) for _ in range(c.depth))
         self.out_norm = nn.GroupNorm(c.norm_groups, c.feature_channels)
         self.emitter_head = nn.Conv2d(c.feature_channels, 1, kernel_size=1)
         self.hidden_head = nn.Conv2d(c.feature_channels, c.hidden_channels, kernel_size=1)
         self.hidden_dropout = nn.Dropout(c.dropout)
 
-    def load_shallower(self, source: RecurrentConvController) -> None:
-        """Take over the weights of a policy with fewer residual blocks and otherwise the same weight shapes.
+    def take_over(self, source: RecurrentConvController) -> None:
+        """Take over the weights of a policy with fewer residual blocks, or without the error maps, and otherwise
+        the same weight shapes.
 
-        The blocks beyond the source's come after them with their convolutions zeroed, so each is the identity
-        and this policy gives the source's outputs until training moves them: a deeper policy (each block sees
-        one tile further) can be fine-tuned from a trained one instead of trained from scratch.
+        The blocks beyond the source's come after them with their convolutions zeroed, so each is the identity,
+        and the error maps' convolution starts at zero: this policy gives the source's outputs until training
+        moves them, so a deeper policy (each block sees one tile further), or one that sees the error maps, can
+        be fine-tuned from a trained one instead of trained from scratch.
         """
         if source.config.depth > self.config.depth:
             raise ValueError(f"source has {source.config.depth} blocks, more than this policy's {self.config.depth}")
+        if source.config.error_maps and not self.config.error_maps:
+            raise ValueError("source sees the error maps and this policy does not")
         for block in self.blocks[source.config.depth :]:
             nn.init.zeros_(block.conv.weight)
             nn.init.zeros_(block.conv.bias)
@@ -143,10 +158,14 @@ class RecurrentConvController(nn.Module):
             )
         param = self.stem.weight
         maps = observation_maps(
-            *(t.to(param.device, param.dtype) for t in (positions, velocities, goals)), c.scales
-        )  # [B, 7K, G, G]
+            *(t.to(param.device, param.dtype) for t in (positions, velocities, goals)), c.scales, c.error_maps
+        )  # [B, 7K (+ 5K), G, G]
+        seen = MAPS_PER_SPHERE * c.num_spheres
+        maps, errors = maps[:, :seen], maps[:, seen:]  # [B, 7K, G, G], [B, 5K or 0, G, G]
         x = torch.cat([maps, self.hidden_dropout(h)], dim=1)  # [B, 7K + M_h, G, G]
         x = self.stem(self.input_norm(x))  # [B, M_theta, G, G]
+        if c.error_maps:
+            x = x + self.error_stem(errors)
         for block in self.blocks:
             x = block(x)
         x = torch.relu(self.out_norm(x))

@@ -9,6 +9,12 @@ Per sphere, seven maps (paper, "Neural Network Controller Design"):
   4  |goal_x - x_i|, 5  |goal_y - y_j|, 6  |goal_z - 0|   (goal distance fields, tile centres at z = 0)
 Each is scaled to order 1 by the constants in FeatureScales. Everything is differentiable with respect to
 the positions and velocities: the mask is an anti-aliased coverage, averaged over sub-samples of each tile.
+
+Optionally (ControllerConfig.error_maps), five more per sphere, after all spheres' seven: the goal's offset from
+the sphere and the sphere's velocity, each times the mask and squashed by tanh, so that errors and speeds of a
+fraction of a unit, which the maps above carry only as small changes of a tile's coverage, are of order 1:
+  0-2  mask * tanh((goal - position) / error_scale)    (x, y, z)
+  3-4  mask * tanh(v_xy / error_speed_scale)           (x, y)
 """
 
 from __future__ import annotations
@@ -18,6 +24,7 @@ import dataclasses
 import torch
 
 MAPS_PER_SPHERE = 7
+ERROR_MAPS_PER_SPHERE = 5
 
 
 @dataclasses.dataclass(frozen=True)
@@ -31,6 +38,8 @@ class FeatureScales:
     length_scale: float = 50.0  # heights and goal distances are divided by this (domain units)
     speed_scale: float = 1.0  # vertical speed divided by this (units / time) in map 3; spheres move at ~0.1-2
     velocity_horizon: float = 5.0  # time (10 steps) the mask is displaced by the velocity in map 2
+    error_scale: float = 5.0  # goal offsets in the error maps are divided by this (domain units)
+    error_speed_scale: float = 0.2  # horizontal speeds in the error maps are divided by this (units / time)
 
     @property
     def tile(self) -> float:
@@ -92,12 +101,17 @@ def reach_gate(positions: torch.Tensor, scales: FeatureScales, reach: float, ram
 
 
 def observation_maps(
-    positions: torch.Tensor, velocities: torch.Tensor, goals: torch.Tensor, scales: FeatureScales
+    positions: torch.Tensor,
+    velocities: torch.Tensor,
+    goals: torch.Tensor,
+    scales: FeatureScales,
+    with_error_maps: bool = False,
 ) -> torch.Tensor:
     """The controller's input.
 
     positions, velocities, goals: [B, K, 3] (domain units, domain units / time). Returns [B, 7K, G, G],
-    sphere k's maps in channels 7k .. 7k+6, map pixel (i, j) on emitter tile (i, j) (i along x).
+    sphere k's maps in channels 7k .. 7k+6, map pixel (i, j) on emitter tile (i, j) (i along x); with
+    with_error_maps, [B, 12K, G, G], sphere k's error maps in channels 7K + 5k .. 7K + 5k + 4.
     """
     for name, t in (("positions", positions), ("velocities", velocities), ("goals", goals)):
         if t.dim() != 3 or t.shape[-1] != 3:
@@ -128,4 +142,10 @@ def observation_maps(
     goal_z = (goals[..., 2, None, None].abs() / scales.length_scale).expand(batch, spheres, g, g)
 
     maps = torch.stack([mask, height, vel_xy, vel_z, goal_x, goal_y, goal_z], dim=2)  # [B, K, 7, G, G]
-    return maps.reshape(batch, spheres * MAPS_PER_SPHERE, g, g)
+    maps = maps.reshape(batch, spheres * MAPS_PER_SPHERE, g, g)
+    if not with_error_maps:
+        return maps
+    offset = torch.tanh((goals - positions) / scales.error_scale)  # [B, K, 3]
+    speed = torch.tanh(velocities[..., :2] / scales.error_speed_scale)  # [B, K, 2]
+    errors = mask.unsqueeze(2) * torch.cat([offset, speed], dim=-1)[..., None, None]  # [B, K, 5, G, G]
+    return torch.cat([maps, errors.reshape(batch, spheres * ERROR_MAPS_PER_SPHERE, g, g)], dim=1)

@@ -91,6 +91,9 @@ class TrainConfig:
     recompute_physics: bool = False  # keep only each window step's input state, rerun the step in backward
     lr: float = 1e-3  # Adam learning rate (the paper: stable in [1e-4, 1e-3])
     lr_final: float | None = None  # cosine decay to this at the last iteration (of `iterations`); None: constant lr
+    # the error maps' convolution learns at this multiple of the learning rate: switched on in a fine-tune, it
+    # starts at zero, while the rest need only small changes
+    error_maps_lr_scale: float = 1.0
     grad_clip: float = 1.0  # max global gradient norm
     beta: float | None = None  # energy weight; None: the task's (0.001, energy 0.02)
     energy_norm: Literal["squared", "absolute"] = "squared"  # beta * sum_k |u_k|^2 (paper), or sum_k |u_k|_1
@@ -311,7 +314,7 @@ def _training_log(run_dir: pathlib.Path, start_iteration: int):
 
 # Feature scales a fine-tune may change from its --init-from policy: the maps keep their meaning and shape,
 # only their size changes (a larger velocity_horizon amplifies the velocity maps, say).
-OBSERVATION_GAINS = ("length_scale", "speed_scale", "velocity_horizon")
+OBSERVATION_GAINS = ("length_scale", "speed_scale", "velocity_horizon", "error_scale", "error_speed_scale")
 # Controller fields no weight depends on, which a fine-tune may change as well.
 WEIGHTLESS_FIELDS = ("dropout", "emitter_reach", "emitter_reach_ramp")
 
@@ -361,6 +364,8 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
         raise ValueError(f"excursion and excursion_radius must be >= 0, got {cfg.excursion}, {cfg.excursion_radius}")
     if not (cfg.stillness >= 0 and cfg.stillness_radius > 0):
         raise ValueError(f"need stillness >= 0 and stillness_radius > 0, got {cfg.stillness}, {cfg.stillness_radius}")
+    if not cfg.error_maps_lr_scale > 0:
+        raise ValueError(f"error_maps_lr_scale must be > 0, got {cfg.error_maps_lr_scale}")
     if not cfg.kick_speed >= 0:
         raise ValueError(f"kick_speed must be >= 0, got {cfg.kick_speed}")
     if cfg.episodes not in ("train", "eval"):
@@ -402,16 +407,26 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
         source = pretrained.load_pretrained(init_from)
         if isinstance(source, SymmetrisedPolicy):  # fine-tune the weights its averaged copies share
             source = source.policy
-        deepened = dataclasses.replace(source.config, depth=max(source.config.depth, cfg.controller.depth))
-        if _with_changeable_fields(deepened, cfg.controller) != cfg.controller:
+        grown = dataclasses.replace(
+            source.config,
+            depth=max(source.config.depth, cfg.controller.depth),
+            error_maps=source.config.error_maps or cfg.controller.error_maps,
+        )
+        if _with_changeable_fields(grown, cfg.controller) != cfg.controller:
             changeable = ", ".join(OBSERVATION_GAINS + WEIGHTLESS_FIELDS)
             raise ValueError(
                 f"--init-from {init_from}: its controller config {source.config} differs from "
-                f"this run's {cfg.controller} (only {changeable} may differ, and depth may grow)"
+                f"this run's {cfg.controller} (only {changeable} may differ, depth may grow and the error maps "
+                "may be switched on)"
             )
-        policy.load_shallower(source)
+        policy.take_over(source)
     policy.to(device).train()
-    optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.lr)
+    error_stem = [p for name, p in policy.named_parameters() if name.startswith("error_stem.")]
+    others = [p for name, p in policy.named_parameters() if not name.startswith("error_stem.")]
+    groups = [{"params": others, "lr_scale": 1.0}]
+    if error_stem:
+        groups.append({"params": error_stem, "lr_scale": cfg.error_maps_lr_scale})
+    optimizer = torch.optim.Adam(groups, lr=cfg.lr)
     start = 0
     if checkpoint is not None:
         policy.load_state_dict(checkpoint["policy"])
@@ -462,7 +477,7 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
             model, worlds[resolution], scenario, cfg, beta, generator, device, pool if from_pool else None
         )
         for group in optimizer.param_groups:
-            group["lr"] = learning_rate(cfg, iteration)
+            group["lr"] = learning_rate(cfg, iteration) * group["lr_scale"]
         optimizer.zero_grad(set_to_none=True)
         loss.backward()  # DDP averages the gradients over processes here
         grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)

@@ -3,7 +3,14 @@ import math
 import pytest
 import torch
 
-from models.features import MAPS_PER_SPHERE, FeatureScales, footprint_mask, observation_maps, reach_gate
+from models.features import (
+    ERROR_MAPS_PER_SPHERE,
+    MAPS_PER_SPHERE,
+    FeatureScales,
+    footprint_mask,
+    observation_maps,
+    reach_gate,
+)
 
 SCALES = FeatureScales()
 VELOCITY_MAP = 2  # channel of the xy velocity map within a sphere's seven
@@ -76,6 +83,25 @@ def test_maps_are_differentiable_in_the_sphere_state():
     maps = observation_maps(position, velocity, torch.tensor([[[50.0, 50.0, 30.0]]]), SCALES)
     (maps * torch.randn_like(maps)).sum().backward()
     assert position.grad.abs().sum() > 0 and velocity.grad.abs().sum() > 0
+
+
+def test_error_maps_follow_the_goal_offset_and_the_velocity_on_the_footprint_only():
+    positions = torch.tensor([[[40.0, 60.0, 30.0], [70.0, 20.0, 25.0]]], dtype=torch.float64)
+    velocities = torch.tensor([[[0.1, -0.05, 0.2], [0.0, 0.0, 0.0]]], dtype=torch.float64)
+    goals = positions + torch.tensor([[[1.0, -2.0, 0.5], [0.0, 0.0, 0.0]]], dtype=torch.float64)
+    maps = observation_maps(positions, velocities, goals, SCALES, with_error_maps=True)
+    assert maps.shape == (1, (MAPS_PER_SPHERE + ERROR_MAPS_PER_SPHERE) * 2, 8, 8)
+    torch.testing.assert_close(maps[:, : 2 * MAPS_PER_SPHERE], observation_maps(positions, velocities, goals, SCALES))
+    mask = maps[0, 0]
+    errors = maps[0, 2 * MAPS_PER_SPHERE :].view(2, ERROR_MAPS_PER_SPHERE, 8, 8)
+    offset = torch.tensor([1.0, -2.0, 0.5], dtype=torch.float64) / SCALES.error_scale
+    speed = torch.tensor([0.1, -0.05], dtype=torch.float64) / SCALES.error_speed_scale
+    for c, value in enumerate(torch.cat([offset, speed])):
+        torch.testing.assert_close(errors[0, c], mask * torch.tanh(value))
+    assert errors[1].abs().max() == 0  # the second sphere is at its goal and at rest
+    assert (errors[0][:, mask == 0] == 0).all()
+    mirrored = observation_maps(positions, -velocities, 2 * positions - goals, SCALES, with_error_maps=True)
+    torch.testing.assert_close(mirrored[:, 2 * MAPS_PER_SPHERE :], -maps[:, 2 * MAPS_PER_SPHERE :])
 
 
 def test_bad_input_is_a_value_error():

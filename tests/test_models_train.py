@@ -338,6 +338,42 @@ def test_init_from_a_shallower_policy_starts_from_its_outputs(tmp_path):
         train.main("move", train.TrainConfig(run_dir=str(tmp_path / "x"), controller=ControllerConfig(depth=1), **tiny))
 
 
+def test_init_from_with_error_maps_starts_from_its_outputs_and_learns_them_at_the_scaled_rate(tmp_path):
+    torch.manual_seed(7)
+    source = RecurrentConvController(ControllerConfig())
+    pretrained.save_policy(source, tmp_path / "source")
+    seeing = ControllerConfig(error_maps=True)
+    tiny = {**TINY, "init_from": str(tmp_path / "source"), "iterations": 1, "controller": seeing}
+    train.main("keep", train.TrainConfig(run_dir=str(tmp_path / "still"), lr=0.0, **tiny))
+    policy = RecurrentConvController(seeing)
+    policy.load_state_dict(torch.load(tmp_path / "still" / "checkpoint.pt", weights_only=True)["policy"])
+    assert policy.error_stem.weight.abs().sum() == 0
+    source.eval()
+    policy.eval()
+    positions = torch.tensor([[[30.0, 60.0, 25.0]]])
+    velocities = torch.tensor([[[0.3, -0.2, 0.1]]])
+    goals = torch.tensor([[[32.0, 57.0, 26.0]]])
+    h = source.initial_hidden(1)
+    expected, h_expected = source(positions, velocities, goals, h)
+    outputs, h = policy(positions, velocities, goals, h)
+    torch.testing.assert_close(outputs, expected)
+    torch.testing.assert_close(h, h_expected)
+
+    # One Adam step moves every weight by about the learning rate, the error maps' by error_maps_lr_scale times it.
+    train.main("keep", train.TrainConfig(run_dir=str(tmp_path / "learnt"), lr=1e-4, error_maps_lr_scale=10.0, **tiny))
+    learnt = torch.load(tmp_path / "learnt" / "checkpoint.pt", weights_only=True)["policy"]
+    stem_step = (learnt["stem.weight"] - source.state_dict()["stem.weight"]).abs().max()
+    assert stem_step == pytest.approx(1e-4, rel=0.01)
+    assert learnt["error_stem.weight"].abs().max() == pytest.approx(1e-3, rel=0.01)
+    with pytest.raises(ValueError, match="error_maps_lr_scale must be > 0"):
+        train.main("keep", train.TrainConfig(run_dir=str(tmp_path / "x"), error_maps_lr_scale=0.0, **tiny))
+
+
+def test_take_over_refuses_a_source_that_sees_more_than_the_policy():
+    with pytest.raises(ValueError, match="sees the error maps"):
+        RecurrentConvController(ControllerConfig()).take_over(RecurrentConvController(ControllerConfig(error_maps=True)))
+
+
 def test_a_fresh_run_refuses_a_run_directory_that_holds_a_run(tmp_path):
     train.main("move", train.TrainConfig(iterations=1, run_dir=str(tmp_path), **TINY))
     before = (tmp_path / "checkpoint.pt").read_bytes(), (tmp_path / "metrics.jsonl").read_text()
