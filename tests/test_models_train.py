@@ -371,7 +371,9 @@ def test_init_from_with_error_maps_starts_from_its_outputs_and_learns_them_at_th
 
 def test_take_over_refuses_a_source_that_sees_more_than_the_policy():
     with pytest.raises(ValueError, match="sees the error maps"):
-        RecurrentConvController(ControllerConfig()).take_over(RecurrentConvController(ControllerConfig(error_maps=True)))
+        RecurrentConvController(ControllerConfig()).take_over(
+            RecurrentConvController(ControllerConfig(error_maps=True))
+        )
 
 
 def test_a_fresh_run_refuses_a_run_directory_that_holds_a_run(tmp_path):
