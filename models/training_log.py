@@ -68,8 +68,9 @@ def summarise(records: list[dict], block: int = 100) -> dict:
         "seconds_per_iteration_median": statistics.median(seconds),
         "seconds_per_iteration_mean": statistics.fmean(seconds),
         "total_hours": sum(seconds) / 3600,
-        # models.train --start-pool logs where each of rank 0's iterations started; None for runs without a pool
-        "pool_starts": sum(r["start"] == "pool" for r in records) if any("start" in r for r in records) else None,
+        # models.train logs where each of rank 0's iterations started ("pool" or "drawn"); None for a run of
+        # which none started from a start pool, as every run without one (and those from before the field)
+        "pool_starts": sum(r.get("start") == "pool" for r in records) or None,
         "curve": curve,
     }
 

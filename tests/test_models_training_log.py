@@ -34,11 +34,13 @@ def test_optional_columns_only_where_every_record_logged_them(tmp_path):
     assert [c["emitter_change_mean"] for c in summary["curve"]] == [None, pytest.approx(0.1)]
 
 
-def test_pool_starts_are_counted_only_for_runs_that_logged_them(tmp_path):
+def test_pool_starts_are_counted_only_for_runs_that_started_from_a_pool(tmp_path):
     starts = ["pool", "pool", "drawn", "pool"]
     rows = [{"iteration": i, "final_distance": 10.0, "seconds": 1.0, "start": s} for i, s in enumerate(starts)]
     _write_log(tmp_path / "metrics.jsonl", rows)
     assert training_log.summarise(training_log.read_log(tmp_path / "metrics.jsonl"))["pool_starts"] == 3
+    _write_log(tmp_path / "metrics.jsonl", [{**r, "start": "drawn"} for r in rows])
+    assert training_log.summarise(training_log.read_log(tmp_path / "metrics.jsonl"))["pool_starts"] is None
     _write_log(tmp_path / "metrics.jsonl", [{k: v for k, v in r.items() if k != "start"} for r in rows])
     assert training_log.summarise(training_log.read_log(tmp_path / "metrics.jsonl"))["pool_starts"] is None
 
