@@ -338,7 +338,7 @@ def test_init_from_a_shallower_policy_starts_from_its_outputs(tmp_path):
         train.main("move", train.TrainConfig(run_dir=str(tmp_path / "x"), controller=ControllerConfig(depth=1), **tiny))
 
 
-def test_init_from_with_error_maps_starts_from_its_outputs_and_learns_them_at_the_scaled_rate(tmp_path):
+def test_init_from_with_error_maps_keeps_the_outputs_and_learns_them_faster(tmp_path):
     torch.manual_seed(7)
     source = RecurrentConvController(ControllerConfig())
     pretrained.save_policy(source, tmp_path / "source")
