@@ -529,6 +529,7 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
                             "path_weight": cfg.path_weight,
                             "lr": cfg.lr,
                             "lr_final": cfg.lr_final,
+                            "error_maps_lr_scale": cfg.error_maps_lr_scale,
                             "init_from": init_from,
                             "episode_steps": [cfg.min_steps, cfg.max_steps],
                             "high_goal_share": scenario.high_goal_share,
