@@ -313,6 +313,21 @@ def test_init_from_carries_the_weights_over_a_changed_observation_gain_dropout_a
         train.main("move", train.TrainConfig(run_dir=str(tmp_path / "x"), controller=ControllerConfig(depth=2), **tiny))
 
 
+def assert_same_steps(source, policy, goals):
+    """Three control steps of both policies from the same sphere state and hidden state give the same outputs."""
+    source.eval()
+    policy.eval()
+    positions = torch.tensor([[[30.0, 60.0, 25.0]]])
+    velocities = torch.tensor([[[0.3, -0.2, 0.1]]])
+    h = source.initial_hidden(1)
+    for _ in range(3):
+        expected, h_expected = source(positions, velocities, goals, h)
+        outputs, h = policy(positions, velocities, goals, h)
+        torch.testing.assert_close(outputs, expected)
+        torch.testing.assert_close(h, h_expected)
+        positions = positions + velocities
+
+
 def test_init_from_a_shallower_policy_starts_from_its_outputs(tmp_path):
     torch.manual_seed(6)
     source = RecurrentConvController(ControllerConfig(depth=2))
@@ -322,18 +337,7 @@ def test_init_from_a_shallower_policy_starts_from_its_outputs(tmp_path):
     deeper = RecurrentConvController(ControllerConfig(depth=4))
     deeper.load_state_dict(torch.load(tmp_path / "deep" / "checkpoint.pt", weights_only=True)["policy"])
     assert deeper.blocks[3].conv.weight.abs().sum() == 0
-    source.eval()
-    deeper.eval()
-    positions = torch.tensor([[[30.0, 60.0, 25.0]]])
-    velocities = torch.tensor([[[0.3, -0.2, 0.1]]])
-    goals = torch.tensor([[[55.0, 40.0, 30.0]]])
-    h = source.initial_hidden(1)
-    for _ in range(3):
-        expected, h_expected = source(positions, velocities, goals, h)
-        outputs, h = deeper(positions, velocities, goals, h)
-        torch.testing.assert_close(outputs, expected)
-        torch.testing.assert_close(h, h_expected)
-        positions = positions + velocities
+    assert_same_steps(source, deeper, goals=torch.tensor([[[55.0, 40.0, 30.0]]]))
     with pytest.raises(ValueError, match="depth may grow"):
         train.main("move", train.TrainConfig(run_dir=str(tmp_path / "x"), controller=ControllerConfig(depth=1), **tiny))
 
@@ -348,16 +352,7 @@ def test_init_from_with_error_maps_keeps_the_outputs_and_learns_them_faster(tmp_
     policy = RecurrentConvController(seeing)
     policy.load_state_dict(torch.load(tmp_path / "still" / "checkpoint.pt", weights_only=True)["policy"])
     assert policy.error_stem.weight.abs().sum() == 0
-    source.eval()
-    policy.eval()
-    positions = torch.tensor([[[30.0, 60.0, 25.0]]])
-    velocities = torch.tensor([[[0.3, -0.2, 0.1]]])
-    goals = torch.tensor([[[32.0, 57.0, 26.0]]])
-    h = source.initial_hidden(1)
-    expected, h_expected = source(positions, velocities, goals, h)
-    outputs, h = policy(positions, velocities, goals, h)
-    torch.testing.assert_close(outputs, expected)
-    torch.testing.assert_close(h, h_expected)
+    assert_same_steps(source, policy, goals=torch.tensor([[[32.0, 57.0, 26.0]]]))  # the error maps are not zero
 
     # One Adam step moves every weight by about the learning rate, the error maps' by error_maps_lr_scale times it.
     train.main("keep", train.TrainConfig(run_dir=str(tmp_path / "learnt"), lr=1e-4, error_maps_lr_scale=10.0, **tiny))
