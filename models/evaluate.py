@@ -231,11 +231,12 @@ def main(
     drawn = sample_episodes(spec.eval, episodes, generator, cfg)
     # drawn after the episodes, so that those are the same with and without pushes
     pushes = random_pushes(drawn.positions.shape[:2], push_speed, push_speed, generator)  # [B, K, 3]
+    episode_ids = list(range(episodes))
     if min_goal_height is not None:
         chosen = (drawn.goals[..., 2] >= min_goal_height).all(dim=1).nonzero()[:, 0]  # [B'] episode indices
         if len(chosen) == 0:
             raise ValueError(f"no {task} episode of the {episodes} has every goal at z >= {min_goal_height}")
-        drawn, pushes = drawn.select(chosen), pushes[chosen]
+        drawn, pushes, episode_ids = drawn.select(chosen), pushes[chosen], chosen.tolist()
     episodes = drawn.positions.shape[0]
     mismatch = sim_mismatch(getattr(net, "training_info", {}).get("sim"), cfg)
     if mismatch:
@@ -276,10 +277,12 @@ def main(
         "emitter_reach": [net.config.emitter_reach, net.config.emitter_reach_ramp],
         "wall_seconds": round(time.monotonic() - began, 1),
         "sim_mismatch": mismatch,
-        f"steps_{steps}": metrics.summarise(positions[:, : steps + 1], goals, outputs[:, :steps], spec.kind),
+        f"steps_{steps}": metrics.summarise(
+            positions[:, : steps + 1], goals, outputs[:, :steps], spec.kind, episode_ids
+        ),
     }
     if long_steps > steps:
-        result[f"steps_{long_steps}"] = metrics.summarise(positions, goals, outputs, spec.kind)
+        result[f"steps_{long_steps}"] = metrics.summarise(positions, goals, outputs, spec.kind, episode_ids)
     out = pathlib.Path(out_dir) if out_dir else RESULTS_DIR / task
     out.mkdir(parents=True, exist_ok=True)
     (out / "metrics.json").write_text(json.dumps(result, indent=2) + "\n")

@@ -337,11 +337,20 @@ def _stats(values: torch.Tensor) -> dict:
     }
 
 
-def summarise(positions: torch.Tensor, goals: torch.Tensor, outputs: torch.Tensor, task_kind: str) -> dict:
+def summarise(
+    positions: torch.Tensor,
+    goals: torch.Tensor,
+    outputs: torch.Tensor,
+    task_kind: str,
+    episode_ids: list[int] | None = None,
+) -> dict:
     """All metrics for one set of episodes, as JSON-ready numbers.
 
-    task_kind: "keep" (within 5 at every step; no path excess), "move" or "two_objects".
+    task_kind: "keep" (within 5 at every step; no path excess), "move" or "two_objects". episode_ids: each
+    episode's number in its seeded set (default 0, 1, ...), by which keep and two_objects list their failures,
+    so that the failures of two policies can be compared episode by episode.
     """
+    ids = list(range(positions.shape[0])) if episode_ids is None else episode_ids
     final = final_distance(positions, goals)  # [B, K]
     summary = {
         "episodes": positions.shape[0],
@@ -367,6 +376,7 @@ def summarise(positions: torch.Tensor, goals: torch.Tensor, outputs: torch.Tenso
         held = (largest < WITHIN).all(dim=1)  # [B]
         summary["max_distance"] = _stats(largest.flatten())
         summary["within_5_every_step"] = held.double().mean().item()
+        summary["failed_episodes"] = [ids[i] for i in (~held).nonzero()[:, 0].tolist()]
         if one_sphere:
             summary["within_5_every_step_by_goal_height"] = share_by_goal_height(held, goals)
             summary["within_5_every_step_by_goal_region"] = share_by_goal_region(held, goals)
@@ -377,7 +387,9 @@ def summarise(positions: torch.Tensor, goals: torch.Tensor, outputs: torch.Tenso
         summary["approach_excess_percent"] = _stats(approach_excess.flatten())
         summary["path_after_arrival"] = _stats(after_arrival.flatten())
     if task_kind == "two_objects":
-        summary["on_their_sides"] = on_their_sides(positions).double().mean().item()
+        delivered = on_their_sides(positions)  # [B]
+        summary["on_their_sides"] = delivered.double().mean().item()
+        summary["failed_episodes"] = [ids[i] for i in (~delivered).nonzero()[:, 0].tolist()]
         summary["on_its_side_by_sphere"] = on_its_side(positions).double().mean(dim=0).tolist()
         summary["failures"] = two_objects_failures(positions)
         summary["on_their_sides_by_start_order"] = on_their_sides_by_start_order(positions)

@@ -90,6 +90,14 @@ def test_min_goal_height_keeps_the_seeded_episodes_with_high_goals(policy_dir, t
     expected = int((full.goals[:, 0, 2] >= height).sum())
     result = run(policy_dir, tmp_path / "high", task="keep", episodes=6, long_steps=0, min_goal_height=height)
     assert result["steps_10"]["episodes"] == expected < 6 and result["min_goal_height"] == height
+    # Failures are named by their number among the seeded episodes: the same in the full set and the subset.
+    # Pushed hard enough, some of the spheres leave their goal within the 10 steps.
+    pushed = dict(task="keep", episodes=6, long_steps=0, push_speed=1.5, push_step=1)
+    everything = run(policy_dir, tmp_path / "all", **pushed)["steps_10"]["failed_episodes"]
+    high = run(policy_dir, tmp_path / "high_pushed", min_goal_height=height, **pushed)["steps_10"]["failed_episodes"]
+    chosen = (full.goals[:, 0, 2] >= height).nonzero()[:, 0].tolist()
+    assert 0 < len(high) < len(everything) < 6
+    assert high == [i for i in everything if i in chosen]
     with pytest.raises(ValueError, match="every goal at z >= 51"):
         run(policy_dir, tmp_path / "none", task="keep", long_steps=0, min_goal_height=51.0)
 

@@ -100,6 +100,8 @@ def test_summaries():
     assert keep["within_5_final"] == 1.0 and keep["within_5_every_step"] == 0.5
     assert keep["emitted_volume_mean"] == pytest.approx(0.25)
     assert keep["final_distance"]["median"] == 0.0 and "path_excess_percent" not in keep
+    assert keep["failed_episodes"] == [1]
+    assert metrics.summarise(positions, goals, outputs, "keep", episode_ids=[4, 9])["failed_episodes"] == [9]
 
     positions[:, 0, 0, 0] -= 30.0  # both now start 30 units away in x
     move = metrics.summarise(positions, goals, outputs, "move")
