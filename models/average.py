@@ -62,7 +62,7 @@ def main(policies: list[str], export: str) -> None:
     target = pretrained.PRETRAINED_DIR / export
     if target.exists():
         raise ValueError(f"{target} exists already; choose another --export name")
-    loaded = [pretrained.load_pretrained(name) for name in policies]
+    loaded = [pretrained.load_controller(name) for name in policies]
     averaged = average_policies(loaded, policies)
     sims = [p.training_info.get("sim") for p in loaded]
     if any(s != sims[0] for s in sims):

@@ -2,8 +2,9 @@
 
 The weights are safetensors (no code runs on load); config.json holds the ControllerConfig under "controller",
 free-form facts about the training run under "training" and, for a policy averaged over its task's symmetries
-(models.symmetry), those symmetries under "symmetries". Anything wrong with either file is a ValueError that
-names the file and says what is wrong.
+(models.symmetry), those symmetries under "symmetries". An output ensemble (models.ensemble) is a directory of
+its members, each saved so, and a config.json that names them under "ensemble". Anything wrong with a file is a
+ValueError that names the file and says what is wrong.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from models.controller import ControllerConfig, RecurrentConvController
+from models.ensemble import EnsemblePolicy
 from models.symmetry import SymmetrisedPolicy, Symmetry
 
 PRETRAINED_DIR = pathlib.Path(__file__).resolve().parent / "pretrained"
@@ -25,14 +27,22 @@ CONFIG_FILE = "config.json"
 
 
 def save_policy(
-    policy: RecurrentConvController | SymmetrisedPolicy, directory: str | pathlib.Path, training: dict | None = None
+    policy: RecurrentConvController | SymmetrisedPolicy | EnsemblePolicy,
+    directory: str | pathlib.Path,
+    training: dict | None = None,
 ):
     """Write the policy's weights and config into `directory` (created if missing), atomically per file."""
+    directory = pathlib.Path(directory)
+    if isinstance(policy, EnsemblePolicy):
+        names = [f"member_{i}" for i in range(len(policy.members))]
+        for name, member in zip(names, policy.members):
+            save_policy(member, directory / name, getattr(member, "training_info", {}))
+        _write_config(directory, {"ensemble": names, "training": training or {}})
+        return
     symmetries = None
     if isinstance(policy, SymmetrisedPolicy):
         symmetries = [dataclasses.asdict(s) for s in policy.symmetries]
         policy = policy.policy
-    directory = pathlib.Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     tensors = {k: v.detach().to("cpu", torch.float32).contiguous() for k, v in policy.state_dict().items()}
     tmp = directory / (WEIGHTS_FILE + ".tmp")
@@ -41,25 +51,53 @@ def save_policy(
     config = {"controller": policy.config.to_dict(), "training": training or {}}
     if symmetries is not None:
         config["symmetries"] = symmetries
+    _write_config(directory, config)
+
+
+def _write_config(directory: pathlib.Path, config: dict) -> None:
+    directory.mkdir(parents=True, exist_ok=True)
     tmp = directory / (CONFIG_FILE + ".tmp")
     tmp.write_text(json.dumps(config, indent=2) + "\n")
     tmp.replace(directory / CONFIG_FILE)
 
 
-def load_policy(directory: str | pathlib.Path, device="cpu") -> RecurrentConvController | SymmetrisedPolicy:
+def _load_ensemble(directory: pathlib.Path, data: dict, device) -> EnsemblePolicy:
+    config_path = directory / CONFIG_FILE
+    names = data["ensemble"]
+    if not isinstance(names, list) or not all(isinstance(n, str) and "/" not in n and n != ".." for n in names):
+        raise ValueError(f"{config_path}: 'ensemble' must list the members' sub-directory names, got {names!r}")
+    members = [load_policy(directory / name, device=device) for name in names]
+    for name, member in zip(names, members):
+        if isinstance(member, EnsemblePolicy):
+            raise ValueError(f"{config_path}: member '{name}' is an ensemble itself")
+    try:
+        ensemble = EnsemblePolicy(members)
+    except ValueError as err:
+        raise ValueError(f"{config_path}: {err}") from err
+    ensemble.training_info = {**data.get("training", {}), "sim": members[0].training_info.get("sim")}
+    return ensemble.eval()
+
+
+def load_policy(
+    directory: str | pathlib.Path, device="cpu"
+) -> RecurrentConvController | SymmetrisedPolicy | EnsemblePolicy:
     """Load a policy saved by save_policy, in eval mode. Raises ValueError naming the bad file."""
     directory = pathlib.Path(directory)
     config_path, weights_path = directory / CONFIG_FILE, directory / WEIGHTS_FILE
-    for path in (config_path, weights_path):
-        if not path.is_file():
-            raise ValueError(f"policy file {path} does not exist")
+    if not config_path.is_file():
+        raise ValueError(f"policy file {config_path} does not exist")
     try:
         data = json.loads(config_path.read_text())
-        config = ControllerConfig.from_dict(data["controller"])
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise ValueError(f"{config_path} is not valid JSON: {err}") from err
+    if isinstance(data, dict) and "ensemble" in data:
+        return _load_ensemble(directory, data, device)
+    try:
+        config = ControllerConfig.from_dict(data["controller"])
     except (KeyError, TypeError, ValueError) as err:
         raise ValueError(f"{config_path} does not hold a valid controller config: {err!r}") from err
+    if not weights_path.is_file():
+        raise ValueError(f"policy file {weights_path} does not exist")
     try:
         symmetries = [Symmetry(**{**s, "spheres": tuple(s["spheres"])}) for s in data.get("symmetries", [])]
     except (KeyError, TypeError) as err:
@@ -121,13 +159,21 @@ def available() -> list[str]:
     """Names of the policies shipped in models/pretrained/."""
     if not PRETRAINED_DIR.is_dir():
         return []
-    return sorted(p.name for p in PRETRAINED_DIR.iterdir() if (p / WEIGHTS_FILE).is_file())
+    return sorted(p.name for p in PRETRAINED_DIR.iterdir() if (p / CONFIG_FILE).is_file())
 
 
-def load_pretrained(name: str, device="cpu") -> RecurrentConvController | SymmetrisedPolicy:
+def load_pretrained(name: str, device="cpu") -> RecurrentConvController | SymmetrisedPolicy | EnsemblePolicy:
     """A shipped policy by name ("keep", "move", "two_objects", "energy"), or a policy directory by path."""
     if name in available():
         return load_policy(PRETRAINED_DIR / name, device=device)
     if "/" in name and pathlib.Path(name).is_dir():
         return load_policy(name, device=device)
     raise ValueError(f"no pretrained policy '{name}'; available: {available()} (or give a directory path)")
+
+
+def load_controller(name: str, device="cpu") -> RecurrentConvController | SymmetrisedPolicy:
+    """load_pretrained for the commands that work on one controller's weights; an ensemble is refused."""
+    policy = load_pretrained(name, device=device)
+    if isinstance(policy, EnsemblePolicy):
+        raise ValueError(f"policy '{name}' is an ensemble of several controllers; name one of its members instead")
+    return policy

@@ -43,7 +43,7 @@ def main(policy: str, emitter_reach: float, export: str, emitter_reach_ramp: flo
     target = pretrained.PRETRAINED_DIR / export
     if target.exists():
         raise ValueError(f"{target} exists already; choose another --export name")
-    gated = with_emitter_reach(pretrained.load_pretrained(policy), emitter_reach, emitter_reach_ramp)
+    gated = with_emitter_reach(pretrained.load_controller(policy), emitter_reach, emitter_reach_ramp)
     training = {**gated.training_info, "emitter_reach_set_on": policy}
     pretrained.save_policy(gated, target, training)
     c = gated.config

@@ -133,7 +133,7 @@ def main(policy: str, task: str, export: str) -> None:
     from models.tasks import get_task
 
     scenario = get_task(task).eval
-    net = pretrained.load_pretrained(policy)
+    net = pretrained.load_controller(policy)
     if isinstance(net, SymmetrisedPolicy):
         raise ValueError(f"policy '{policy}' is averaged over its symmetries already")
     symmetries = task_symmetries(scenario.num_spheres, scenario.fixed_goals, net.config.scales.domain_size)

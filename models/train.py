@@ -404,7 +404,7 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
     policy = RecurrentConvController(cfg.controller)
     init_from = spec.init_from if cfg.init_from == "task" else cfg.init_from
     if init_from and checkpoint is None:
-        source = pretrained.load_pretrained(init_from)
+        source = pretrained.load_controller(init_from)
         if isinstance(source, SymmetrisedPolicy):  # fine-tune the weights its averaged copies share
             source = source.policy
         grown = dataclasses.replace(

@@ -1,0 +1,89 @@
+"""Output ensembles: the members' outputs averaged step by step, saving and loading, unlike members refused."""
+
+import json
+
+import pytest
+import torch
+
+from models import ensemble, pretrained
+from models.controller import ControllerConfig, RecurrentConvController
+from models.ensemble import EnsemblePolicy
+from models.symmetry import SymmetrisedPolicy, task_symmetries
+
+
+def _controller(seed, **config):
+    torch.manual_seed(seed)
+    return RecurrentConvController(ControllerConfig(**config)).eval()
+
+
+def _steps(policy, steps=3, batch=2):
+    """The outputs of `steps` control steps from a fixed start, each with the hidden state the last left."""
+    torch.manual_seed(11)
+    positions, velocities = 15 + 70 * torch.rand(batch, 1, 3), 0.3 * torch.randn(batch, 1, 3)
+    goals = 15 + 35 * torch.rand(batch, 1, 3)
+    h, outputs = policy.initial_hidden(batch), []
+    for _ in range(steps):
+        u, h = policy(positions, velocities, goals, h)
+        outputs.append(u)
+        positions = positions + velocities
+    return torch.stack(outputs)  # [steps, B, G, G]
+
+
+def test_outputs_are_the_mean_of_the_members_each_with_its_own_memory():
+    # A plain controller, one averaged over 8 symmetries (8 hidden rows per episode) and one with error maps.
+    members = [_controller(0), SymmetrisedPolicy(_controller(1), task_symmetries(1)), _controller(2, error_maps=True)]
+    torch.nn.init.normal_(members[2].error_stem.weight, std=0.1)
+    pair = EnsemblePolicy(members)
+    assert pair.initial_hidden(2).shape == (2 * (1 + 8 + 1), 16, 8, 8)
+    expected = torch.stack([_steps(m) for m in members]).mean(dim=0)
+    torch.testing.assert_close(_steps(pair), expected)
+    assert not torch.allclose(_steps(members[0]), expected)
+
+
+def test_a_saved_ensemble_loads_with_the_same_outputs(tmp_path):
+    pair = EnsemblePolicy([_controller(0), SymmetrisedPolicy(_controller(1), task_symmetries(1))])
+    for member in pair.members:
+        member.training_info = {"sim": {"resolution": 32}}
+    pretrained.save_policy(pair, tmp_path / "pair", {"ensemble_of": ["a", "b"]})
+    loaded = pretrained.load_policy(tmp_path / "pair")
+    assert isinstance(loaded, EnsemblePolicy) and isinstance(loaded.members[1], SymmetrisedPolicy)
+    assert loaded.training_info == {"ensemble_of": ["a", "b"], "sim": {"resolution": 32}}
+    torch.testing.assert_close(_steps(loaded), _steps(pair))
+
+
+def test_unlike_members_and_nested_or_broken_ensembles_are_refused(tmp_path):
+    with pytest.raises(ValueError, match="at least two"):
+        EnsemblePolicy([_controller(0)])
+    with pytest.raises(ValueError, match="must agree"):
+        EnsemblePolicy([_controller(0), _controller(1, hidden_channels=8)])
+    with pytest.raises(ValueError, match="must agree"):
+        EnsemblePolicy([_controller(0), _controller(1, num_spheres=2)])
+
+    pair = EnsemblePolicy([_controller(0), _controller(1)])
+    pretrained.save_policy(pair, tmp_path / "pair")
+    with pytest.raises(ValueError, match="is an ensemble of several controllers"):
+        pretrained.load_controller(str(tmp_path / "pair"))
+    config = tmp_path / "pair" / "config.json"
+    config.write_text(json.dumps({"ensemble": ["member_0", "../elsewhere"]}))
+    with pytest.raises(ValueError, match="sub-directory names"):
+        pretrained.load_policy(tmp_path / "pair")
+    config.write_text(json.dumps({"ensemble": ["member_0", "member_2"]}))
+    with pytest.raises(ValueError, match="member_2.*does not exist"):
+        pretrained.load_policy(tmp_path / "pair")
+    (tmp_path / "pair" / "member_1" / "model.safetensors").write_bytes(b"not weights")
+    config.write_text(json.dumps({"ensemble": ["member_0", "member_1"]}))
+    with pytest.raises(ValueError, match="member_1.*not a readable safetensors"):
+        pretrained.load_policy(tmp_path / "pair")
+
+
+def test_the_command_saves_an_ensemble_and_refuses_to_nest_one(tmp_path, monkeypatch):
+    monkeypatch.setattr(pretrained, "PRETRAINED_DIR", tmp_path)
+    for seed in (0, 1):
+        pretrained.save_policy(_controller(seed), tmp_path / f"p{seed}")
+    ensemble.main(["p0", "p1"], "pair")
+    assert pretrained.load_pretrained("pair").training_info["ensemble_of"] == ["p0", "p1"]
+    assert "pair" in pretrained.available()
+    with pytest.raises(ValueError, match="is an ensemble already"):
+        ensemble.main(["pair", "p0"], "nested")
+    with pytest.raises(ValueError, match="exists already"):
+        ensemble.main(["p0", "p1"], "pair")
