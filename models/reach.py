@@ -17,14 +17,22 @@ import tyro
 
 from models import pretrained
 from models.controller import RecurrentConvController
+from models.ensemble import EnsemblePolicy
 from models.symmetry import SymmetrisedPolicy
 
 
 def with_emitter_reach(
-    policy: RecurrentConvController | SymmetrisedPolicy, reach: float | None = None, ramp: float | None = None
-) -> RecurrentConvController | SymmetrisedPolicy:
+    policy: RecurrentConvController | SymmetrisedPolicy | EnsemblePolicy,
+    reach: float | None = None,
+    ramp: float | None = None,
+) -> RecurrentConvController | SymmetrisedPolicy | EnsemblePolicy:
     """The policy, same weights, with its outputs gated at `reach` / `ramp` (ControllerConfig.emitter_reach,
-    .emitter_reach_ramp; None keeps the policy's own, reach 0 removes the gate). Changes `policy` in place."""
+    .emitter_reach_ramp; None keeps the policy's own, reach 0 removes the gate; an ensemble's every member).
+    Changes `policy` in place."""
+    if isinstance(policy, EnsemblePolicy):
+        for member in policy.members:
+            with_emitter_reach(member, reach, ramp)
+        return policy
     inner = policy.policy if isinstance(policy, SymmetrisedPolicy) else policy
     changes = {k: v for k, v in (("emitter_reach", reach), ("emitter_reach_ramp", ramp)) if v is not None}
     inner.config = dataclasses.replace(inner.config, **changes)  # validated by ControllerConfig

@@ -8,6 +8,7 @@ import torch
 from models import ensemble, pretrained
 from models.controller import ControllerConfig, RecurrentConvController
 from models.ensemble import EnsemblePolicy
+from models.reach import with_emitter_reach
 from models.symmetry import SymmetrisedPolicy, task_symmetries
 
 
@@ -38,6 +39,13 @@ def test_outputs_are_the_mean_of_the_members_each_with_its_own_memory():
     expected = torch.stack([_steps(m) for m in members]).mean(dim=0)
     torch.testing.assert_close(_steps(pair), expected)
     assert not torch.allclose(_steps(members[0]), expected)
+
+
+def test_an_emitter_reach_gates_every_member():
+    pair = with_emitter_reach(
+        EnsemblePolicy([_controller(0), SymmetrisedPolicy(_controller(1), task_symmetries(1))]), 20.0
+    )
+    assert [m.config.emitter_reach for m in pair.members] == [20.0, 20.0]
 
 
 def test_a_saved_ensemble_loads_with_the_same_outputs(tmp_path):

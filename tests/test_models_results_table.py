@@ -52,6 +52,14 @@ def test_a_weight_average_is_named_by_its_sources(tmp_path):
     assert "| move (weight average of keep_a, keep_b) |" in results_table.table(tmp_path)
 
 
+def test_an_ensemble_is_named_by_its_members(tmp_path):
+    (tmp_path / "keep").mkdir()
+    summary = _summary(1.0, within_5_every_step=0.9)
+    result = {"policy": "keep", "policy_training": {"ensemble_of": ["keep_a", "keep_b"]}, "steps_600": summary}
+    (tmp_path / "keep" / "metrics.json").write_text(json.dumps(result))
+    assert "| keep (outputs of keep_a and keep_b averaged) |" in results_table.table(tmp_path)
+
+
 def test_corrupt_metrics_file_is_a_clear_error(tmp_path):
     (tmp_path / "move").mkdir()
     (tmp_path / "move" / "metrics.json").write_text("{not json")
