@@ -68,7 +68,8 @@ def test_missing_policy():
 def test_shipped_policies_load_and_are_small():
     for name in available():
         policy = models.load_pretrained(name)
-        assert (PRETRAINED_DIR / name / WEIGHTS_FILE).stat().st_size < 1_000_000
+        weights = list((PRETRAINED_DIR / name).rglob(WEIGHTS_FILE))  # an ensemble's: one per member
+        assert weights and all(path.stat().st_size < 1_000_000 for path in weights)
         outputs, _ = policy(*(torch.full((1, policy.config.num_spheres, 3), 40.0),) * 3, policy.initial_hidden(1))
         assert outputs.shape == (1, 8, 8)
 
