@@ -6,7 +6,7 @@ the number of spheres, the emitter grid and the size of the hidden state (their 
 tensor, stacked along the batch). Two keep policies that fail on different episodes (metrics.json,
 `failed_episodes`) can hold more spheres together than either alone (models/EXPERIMENTS.md).
 
-    fluid-streams ensemble --policies keep keep_errmaps --export keep_pair
+    fluid-streams ensemble --policies keep_bptt240_more keep_errmaps --export keep_pair
 
 A saved ensemble is a directory with one sub-directory per member, each a policy as models.pretrained saves it.
 """
