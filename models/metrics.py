@@ -337,6 +337,11 @@ def _stats(values: torch.Tensor) -> dict:
     }
 
 
+def _numbered(chosen: torch.Tensor, ids: list[int]) -> list[int]:
+    """The ids of the episodes where the [B] bool `chosen` is true."""
+    return [ids[i] for i in chosen.nonzero()[:, 0].tolist()]
+
+
 def summarise(
     positions: torch.Tensor,
     goals: torch.Tensor,
@@ -376,7 +381,7 @@ def summarise(
         held = (largest < WITHIN).all(dim=1)  # [B]
         summary["max_distance"] = _stats(largest.flatten())
         summary["within_5_every_step"] = held.double().mean().item()
-        summary["failed_episodes"] = [ids[i] for i in (~held).nonzero()[:, 0].tolist()]
+        summary["failed_episodes"] = _numbered(~held, ids)
         if one_sphere:
             summary["within_5_every_step_by_goal_height"] = share_by_goal_height(held, goals)
             summary["within_5_every_step_by_goal_region"] = share_by_goal_region(held, goals)
@@ -389,7 +394,7 @@ def summarise(
     if task_kind == "two_objects":
         delivered = on_their_sides(positions)  # [B]
         summary["on_their_sides"] = delivered.double().mean().item()
-        summary["failed_episodes"] = [ids[i] for i in (~delivered).nonzero()[:, 0].tolist()]
+        summary["failed_episodes"] = _numbered(~delivered, ids)
         summary["on_its_side_by_sphere"] = on_its_side(positions).double().mean(dim=0).tolist()
         summary["failures"] = two_objects_failures(positions)
         summary["on_their_sides_by_start_order"] = on_their_sides_by_start_order(positions)

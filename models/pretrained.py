@@ -64,7 +64,10 @@ def _write_config(directory: pathlib.Path, config: dict) -> None:
 def _load_ensemble(directory: pathlib.Path, data: dict, device) -> EnsemblePolicy:
     config_path = directory / CONFIG_FILE
     names = data["ensemble"]
-    if not isinstance(names, list) or not all(isinstance(n, str) and "/" not in n and n != ".." for n in names):
+    inside = directory.resolve()
+    if not isinstance(names, list) or not all(
+        isinstance(n, str) and (directory / n).resolve().parent == inside for n in names
+    ):
         raise ValueError(f"{config_path}: 'ensemble' must list the members' sub-directory names, got {names!r}")
     members = [load_policy(directory / name, device=device) for name in names]
     for name, member in zip(names, members):

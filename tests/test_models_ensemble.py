@@ -72,9 +72,10 @@ def test_unlike_members_and_nested_or_broken_ensembles_are_refused(tmp_path):
     with pytest.raises(ValueError, match="is an ensemble of several controllers"):
         pretrained.load_controller(str(tmp_path / "pair"))
     config = tmp_path / "pair" / "config.json"
-    config.write_text(json.dumps({"ensemble": ["member_0", "../elsewhere"]}))
-    with pytest.raises(ValueError, match="sub-directory names"):
-        pretrained.load_policy(tmp_path / "pair")
+    for outside in ("../elsewhere", ".", "member_0/.."):  # "." would load the ensemble as its own member
+        config.write_text(json.dumps({"ensemble": ["member_0", outside]}))
+        with pytest.raises(ValueError, match="sub-directory names"):
+            pretrained.load_policy(tmp_path / "pair")
     config.write_text(json.dumps({"ensemble": ["member_0", "member_2"]}))
     with pytest.raises(ValueError, match="member_2.*does not exist"):
         pretrained.load_policy(tmp_path / "pair")
