@@ -6,6 +6,9 @@ blocks process them; two 1x1 heads give the 64 emitter outputs (sigmoid, in [0, 
 update (scaled residual). With error_maps, 5 more maps per sphere (the goal's offset and the sphere's
 horizontal velocity, at sub-unit resolution) enter through a convolution of their own whose output is added to
 the stem's; it starts at zero, so switching them on for a fine-tune starts from the trained policy's outputs.
+With output_traces, the hidden state carries after its M_h channels one map per time constant tau: the
+policy's own outputs averaged exponentially over about tau steps, a record of the flow its emitters have built
+(which it cannot see), entering through another convolution that starts at zero.
 The controller sees only the spheres' state, never the fluid, so one trained at one grid resolution can drive a
 simulation at another.
 """
@@ -38,6 +41,9 @@ class ControllerConfig:
     emitter_reach_ramp: float = 10.0  # width of the gate's linear ramp from on to off (domain units)
     # the 5 error maps per sphere (models.features) as a further input, through a convolution of their own
     error_maps: bool = False
+    # time constants (control steps) of the exponential averages of the policy's own outputs that it sees as
+    # well, carried in its hidden state; (): none
+    output_traces: tuple[float, ...] = ()
     scales: FeatureScales = dataclasses.field(default_factory=FeatureScales)  # observation geometry/scales
 
     def __post_init__(self) -> None:
@@ -50,6 +56,7 @@ class ControllerConfig:
             (0.0 < self.residual_scale <= 1.0, "residual_scale must be in (0, 1]"),
             (self.emitter_reach >= 0.0, "emitter_reach must be >= 0 (0: no gate)"),
             (self.emitter_reach_ramp > 0.0, "emitter_reach_ramp must be > 0"),
+            (all(tau >= 1.0 for tau in self.output_traces), "every output trace's time constant must be >= 1 step"),
             (
                 self.norm_groups >= 1 and self.feature_channels % self.norm_groups == 0,
                 "feature_channels must be a multiple of norm_groups",
@@ -66,7 +73,13 @@ class ControllerConfig:
     def from_dict(cls, data: dict) -> ControllerConfig:
         data = dict(data)
         scales = FeatureScales(**data.pop("scales", {}))
-        return cls(**data, scales=scales)
+        traces = tuple(float(tau) for tau in data.pop("output_traces", ()))  # JSON stores the tuple as a list
+        return cls(**data, output_traces=traces, scales=scales)
+
+    @property
+    def state_channels(self) -> int:
+        """Channels of the hidden state as the policy passes it on: M_h, then one per output trace."""
+        return self.hidden_channels + len(self.output_traces)
 
 
 class ConvBlock(nn.Module):
@@ -99,6 +112,12 @@ class RecurrentConvController(nn.Module):
             self.error_stem = nn.Conv2d(ERROR_MAPS_PER_SPHERE * c.num_spheres, c.feature_channels, 3, padding=1)
             nn.init.zeros_(self.error_stem.weight)
             nn.init.zeros_(self.error_stem.bias)
+        if c.output_traces:
+            # Zero at first for the same reason; the traces lie in [0, 1], as the outputs do.
+            self.trace_stem = nn.Conv2d(len(c.output_traces), c.feature_channels, 3, padding=1)
+            nn.init.zeros_(self.trace_stem.weight)
+            nn.init.zeros_(self.trace_stem.bias)
+            self.register_buffer("trace_rates", 1.0 / torch.tensor(c.output_traces), persistent=False)
         self.blocks = nn.ModuleList(ConvBlock(c.feature_channels, c.norm_groups) for _ in range(c.depth))
         self.out_norm = nn.GroupNorm(c.norm_groups, c.feature_channels)
         self.emitter_head = nn.Conv2d(c.feature_channels, 1, kernel_size=1)
@@ -106,18 +125,22 @@ class RecurrentConvController(nn.Module):
         self.hidden_dropout = nn.Dropout(c.dropout)
 
     def take_over(self, source: RecurrentConvController) -> None:
-        """Take over the weights of a policy with fewer residual blocks, or without the error maps, and otherwise
-        the same weight shapes.
+        """Take over the weights of a policy with fewer residual blocks, or without the error maps or output
+        traces, and otherwise the same weight shapes.
 
         The blocks beyond the source's come after them with their convolutions zeroed, so each is the identity,
-        and the error maps' convolution starts at zero: this policy gives the source's outputs until training
-        moves them, so a deeper policy (each block sees one tile further), or one that sees the error maps, can
-        be fine-tuned from a trained one instead of trained from scratch.
+        and the error maps' and the traces' convolutions start at zero: this policy gives the source's outputs
+        until training moves them, so a deeper policy (each block sees one tile further), or one that sees more,
+        can be fine-tuned from a trained one instead of trained from scratch.
         """
         if source.config.depth > self.config.depth:
             raise ValueError(f"source has {source.config.depth} blocks, more than this policy's {self.config.depth}")
         if source.config.error_maps and not self.config.error_maps:
             raise ValueError("source sees the error maps and this policy does not")
+        if source.config.output_traces and source.config.output_traces != self.config.output_traces:
+            raise ValueError(
+                f"source sees output traces {source.config.output_traces}, this policy {self.config.output_traces}"
+            )
         for block in self.blocks[source.config.depth :]:
             nn.init.zeros_(block.conv.weight)
             nn.init.zeros_(block.conv.bias)
@@ -126,21 +149,22 @@ class RecurrentConvController(nn.Module):
         self.load_state_dict(own)
 
     def initial_hidden(self, batch_size: int, device=None, dtype=None) -> torch.Tensor:
-        """h_0: [batch_size, M_h, G, G], every element 1/sqrt(M_h)."""
+        """h_0: [batch_size, M_h + traces, G, G], every element 1/sqrt(M_h), the traces' 0 (nothing emitted)."""
         param = self.stem.weight
-        g = self.config.scales.grid
-        shape = (batch_size, self.config.hidden_channels, g, g)
-        return torch.full(
-            shape,
-            1.0 / math.sqrt(self.config.hidden_channels),
+        c = self.config
+        g = c.scales.grid
+        h = torch.full(
+            (batch_size, c.hidden_channels, g, g),
+            1.0 / math.sqrt(c.hidden_channels),
             device=device or param.device,
             dtype=dtype or param.dtype,
         )
+        return torch.cat([h, h.new_zeros(batch_size, len(c.output_traces), g, g)], dim=1)
 
     def forward(
         self, positions: torch.Tensor, velocities: torch.Tensor, goals: torch.Tensor, h: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """positions, velocities, goals: [B, K, 3]; h: [B, M_h, G, G].
+        """positions, velocities, goals: [B, K, 3]; h: [B, M_h + traces, G, G] (initial_hidden).
 
         Returns outputs [B, G, G] in [0, 1] (emitter (i, j), i along x) and the next hidden state.
         """
@@ -151,9 +175,9 @@ class RecurrentConvController(nn.Module):
                 f"[B, {c.num_spheres}, 3], got {list(positions.shape)}"
             )
         g = c.scales.grid
-        if h.shape != (positions.shape[0], c.hidden_channels, g, g):
+        if h.shape != (positions.shape[0], c.state_channels, g, g):
             raise ValueError(
-                f"hidden state must be [{positions.shape[0]}, {c.hidden_channels}, {g}, {g}] "
+                f"hidden state must be [{positions.shape[0]}, {c.state_channels}, {g}, {g}] "
                 f"(policy.initial_hidden(batch_size)), got {list(h.shape)}"
             )
         param = self.stem.weight
@@ -162,10 +186,13 @@ class RecurrentConvController(nn.Module):
         )  # [B, 7K (+ 5K), G, G]
         seen = MAPS_PER_SPHERE * c.num_spheres
         maps, errors = maps[:, :seen], maps[:, seen:]  # [B, 7K, G, G], [B, 5K or 0, G, G]
+        h, traces = h[:, : c.hidden_channels], h[:, c.hidden_channels :]  # [B, M_h, G, G], [B, traces, G, G]
         x = torch.cat([maps, self.hidden_dropout(h)], dim=1)  # [B, 7K + M_h, G, G]
         x = self.stem(self.input_norm(x))  # [B, M_theta, G, G]
         if c.error_maps:
             x = x + self.error_stem(errors)
+        if c.output_traces:
+            x = x + self.trace_stem(traces)
         for block in self.blocks:
             x = block(x)
         x = torch.relu(self.out_norm(x))
@@ -175,4 +202,8 @@ class RecurrentConvController(nn.Module):
             outputs = outputs * reach_gate(positions, c.scales, c.emitter_reach, c.emitter_reach_ramp)
         # Scaled residual update towards a bounded target: |h| stays <= 1 however long the episode runs.
         h = h + c.residual_scale * (torch.tanh(self.hidden_head(x)) - h)  # [B, M_h, G, G]
-        return outputs, h
+        if not c.output_traces:
+            return outputs, h
+        rates = self.trace_rates.to(traces.dtype)[:, None, None]  # [traces, 1, 1]
+        traces = traces + rates * (outputs.unsqueeze(1) - traces)  # [B, traces, G, G]
+        return outputs, torch.cat([h, traces], dim=1)

@@ -28,16 +28,16 @@ class EnsemblePolicy(nn.Module):
         first = members[0].config
         for i, member in enumerate(members[1:], start=1):
             c = member.config
-            same = (c.num_spheres, c.scales.grid, c.hidden_channels) == (
+            same = (c.num_spheres, c.scales.grid, c.state_channels) == (
                 first.num_spheres,
                 first.scales.grid,
-                first.hidden_channels,
+                first.state_channels,
             )
             if not same:
                 raise ValueError(
                     f"member {i} controls {c.num_spheres} sphere(s) on a {c.scales.grid}x{c.scales.grid} grid with "
-                    f"{c.hidden_channels} hidden channels; member 0: {first.num_spheres}, {first.scales.grid}, "
-                    f"{first.hidden_channels}; ensemble members must agree on these"
+                    f"{c.state_channels} hidden channels; member 0: {first.num_spheres}, {first.scales.grid}, "
+                    f"{first.state_channels}; ensemble members must agree on these"
                 )
         self.members = nn.ModuleList(members)
         # Hidden-state rows per episode for each member: 1, or its symmetry count for a SymmetrisedPolicy.

@@ -94,6 +94,7 @@ class TrainConfig:
     # the error maps' convolution learns at this multiple of the learning rate: switched on in a fine-tune, it
     # starts at zero, while the rest need only small changes
     error_maps_lr_scale: float = 1.0
+    output_traces_lr_scale: float = 1.0  # the same for the output traces' convolution
     grad_clip: float = 1.0  # max global gradient norm
     beta: float | None = None  # energy weight; None: the task's (0.001, energy 0.02)
     energy_norm: Literal["squared", "absolute"] = "squared"  # beta * sum_k |u_k|^2 (paper), or sum_k |u_k|_1
@@ -158,7 +159,7 @@ def _episode_loss(
             wind=episodes.wind.to(device, dtype),
         )
     module = policy.module if hasattr(policy, "module") else policy
-    h = module.initial_hidden(cfg.batch_size)  # [B, M_h, G, G]
+    h = module.initial_hidden(cfg.batch_size)  # [B, M_h + traces, G, G]
     previous = None  # the last step's outputs [B, G, G], for the smoothness term
 
     with torch.no_grad():  # warm-up: no graph kept
@@ -364,8 +365,9 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
         raise ValueError(f"excursion and excursion_radius must be >= 0, got {cfg.excursion}, {cfg.excursion_radius}")
     if not (cfg.stillness >= 0 and cfg.stillness_radius > 0):
         raise ValueError(f"need stillness >= 0 and stillness_radius > 0, got {cfg.stillness}, {cfg.stillness_radius}")
-    if not cfg.error_maps_lr_scale > 0:
-        raise ValueError(f"error_maps_lr_scale must be > 0, got {cfg.error_maps_lr_scale}")
+    for scale in ("error_maps_lr_scale", "output_traces_lr_scale"):
+        if not getattr(cfg, scale) > 0:
+            raise ValueError(f"{scale} must be > 0, got {getattr(cfg, scale)}")
     if not cfg.kick_speed >= 0:
         raise ValueError(f"kick_speed must be >= 0, got {cfg.kick_speed}")
     if cfg.episodes not in ("train", "eval"):
@@ -411,21 +413,24 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
             source.config,
             depth=max(source.config.depth, cfg.controller.depth),
             error_maps=source.config.error_maps or cfg.controller.error_maps,
+            output_traces=source.config.output_traces or cfg.controller.output_traces,
         )
         if _with_changeable_fields(grown, cfg.controller) != cfg.controller:
             changeable = ", ".join(OBSERVATION_GAINS + WEIGHTLESS_FIELDS)
             raise ValueError(
                 f"--init-from {init_from}: its controller config {source.config} differs from "
                 f"this run's {cfg.controller} (only {changeable} may differ, depth may grow and the error maps "
-                "may be switched on)"
+                "and output traces may be switched on)"
             )
         policy.take_over(source)
     policy.to(device).train()
-    error_stem = [p for name, p in policy.named_parameters() if name.startswith("error_stem.")]
-    others = [p for name, p in policy.named_parameters() if not name.startswith("error_stem.")]
-    groups = [{"params": others, "lr_scale": 1.0}]
-    if error_stem:
-        groups.append({"params": error_stem, "lr_scale": cfg.error_maps_lr_scale})
+    # One parameter group per learning-rate scale: the rest of the network's first, as checkpoints expect.
+    scaled_layers = {"error_stem": cfg.error_maps_lr_scale, "trace_stem": cfg.output_traces_lr_scale}
+    by_layer: dict[str, list] = {"": []}
+    for name, parameter in policy.named_parameters():
+        layer = name.split(".")[0]
+        by_layer.setdefault(layer if layer in scaled_layers else "", []).append(parameter)
+    groups = [{"params": params, "lr_scale": scaled_layers.get(layer, 1.0)} for layer, params in by_layer.items()]
     optimizer = torch.optim.Adam(groups, lr=cfg.lr)
     start = 0
     if checkpoint is not None:
@@ -530,6 +535,7 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
                             "lr": cfg.lr,
                             "lr_final": cfg.lr_final,
                             "error_maps_lr_scale": cfg.error_maps_lr_scale,
+                            "output_traces_lr_scale": cfg.output_traces_lr_scale,
                             "init_from": init_from,
                             "episode_steps": [cfg.min_steps, cfg.max_steps],
                             "high_goal_share": scenario.high_goal_share,

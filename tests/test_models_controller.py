@@ -89,3 +89,42 @@ def test_wrong_shapes_are_value_errors():
         policy(*inputs(1, 2), policy.initial_hidden(3))
     with pytest.raises(ValueError, match="norm_groups"):
         ControllerConfig(feature_channels=30, norm_groups=4)
+
+
+def test_output_traces_are_exponential_averages_of_the_outputs_carried_after_the_hidden_state():
+    policy = make(output_traces=(1.0, 4.0)).eval()
+    h = policy.initial_hidden(2)
+    assert h.shape == (2, 16 + 2, 8, 8) and (h[:, 16:] == 0).all()
+    x, v, g = inputs(2, 1)
+    expected = torch.zeros(2, 2, 8, 8)
+    for _ in range(4):
+        outputs, h = policy(x, v, g, h)
+        expected = expected + torch.tensor([1.0, 0.25])[:, None, None] * (outputs.unsqueeze(1) - expected)
+        torch.testing.assert_close(h[:, 16:], expected)
+    torch.testing.assert_close(h[:, 16], outputs)  # a time constant of one step: the last outputs
+
+    # Their convolution starts at zero: the policy steps as the same weights without traces do, until it learns.
+    blind = make().eval()
+    blind_h = blind.initial_hidden(2)
+    seeing = make(output_traces=(10.0,)).eval()
+    seeing.take_over(blind)
+    seeing_h = seeing.initial_hidden(2)
+    for _ in range(3):
+        (u_blind, blind_h), (u_seeing, seeing_h) = blind(x, v, g, blind_h), seeing(x, v, g, seeing_h)
+        torch.testing.assert_close(u_seeing, u_blind)
+        torch.testing.assert_close(seeing_h[:, :16], blind_h)
+    torch.nn.init.normal_(seeing.trace_stem.weight, std=0.1)
+    assert not torch.allclose(seeing(x, v, g, seeing_h)[0], blind(x, v, g, blind_h)[0])
+
+
+def test_output_traces_in_the_config():
+    config = ControllerConfig(output_traces=(25.0, 100.0))
+    assert ControllerConfig.from_dict(config.to_dict()) == config  # JSON's list back to a tuple
+    assert config.state_channels == config.hidden_channels + 2
+    with pytest.raises(ValueError, match="time constant must be >= 1 step"):
+        ControllerConfig(output_traces=(0.5,))
+    with pytest.raises(ValueError, match="sees output traces"):
+        make().take_over(make(output_traces=(25.0,)))
+    policy = make(output_traces=(25.0,))
+    with pytest.raises(ValueError, match=r"hidden state must be \[1, 17, 8, 8\]"):
+        policy(*inputs(1, 1), make().initial_hidden(1))

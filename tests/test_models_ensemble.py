@@ -64,6 +64,8 @@ def test_unlike_members_and_nested_or_broken_ensembles_are_refused(tmp_path):
         EnsemblePolicy([_controller(0)])
     with pytest.raises(ValueError, match="must agree"):
         EnsemblePolicy([_controller(0), _controller(1, hidden_channels=8)])
+    with pytest.raises(ValueError, match="17 hidden channels.*must agree"):  # the output trace travels in the state
+        EnsemblePolicy([_controller(0), _controller(1, output_traces=(25.0,))])
     with pytest.raises(ValueError, match="must agree"):
         EnsemblePolicy([_controller(0), _controller(1, num_spheres=2)])
 
