@@ -47,6 +47,9 @@ backward pass (activation checkpointing): longer windows and batches fit in memo
 forward per backpropagated step.
 `--symmetrise` trains the policy averaged over the task's symmetries (models.symmetry), the form the shipped
 policies take, so the loss sees the controller that is evaluated.
+`--alongside P` (not in the paper) trains the policy as a further member of an output ensemble (models.ensemble)
+with the pretrained policy P, or P's members, which stay frozen: the loss sees the averaged outputs, so the new
+member learns to mend what P gets wrong rather than to be good alone; the export is the whole ensemble.
 Every iteration's randomness (episodes, length, dropout) is seeded by (seed, rank, iteration), so a resumed
 run replays exactly what an uninterrupted one would have done. The policy sees only sphere state, so most
 iterations can run on a coarse grid and the last `final_iterations` on the paper's 32^3 (curriculum).
@@ -69,6 +72,7 @@ from tqdm import tqdm
 import sim
 from models import pretrained, start_pool
 from models.controller import ControllerConfig, RecurrentConvController
+from models.ensemble import EnsemblePolicy
 from models.metrics import LEFT_SIDE, RIGHT_SIDE
 from models.pretrained import sim_mismatch
 from models.symmetry import SymmetrisedPolicy, task_symmetries
@@ -122,6 +126,9 @@ class TrainConfig:
     stop_at: int | None = None  # end this invocation after this iteration, with a checkpoint (resume later)
     resume: bool = False  # continue from run_dir/checkpoint.pt with its config (see RESUME_OVERRIDES)
     init_from: str | None = "task"  # pretrained policy to start from; "task": the task's (energy: move)
+    # pretrained policy or ensemble that drives the emitters with this one, frozen, their outputs averaged: this
+    # policy is trained as the member that completes it (the export is the whole ensemble); None: alone
+    alongside: str | None = None
     export: str | None = None  # also save the policy to models/pretrained/<export>/ at every checkpoint
     progress: bool = True  # tqdm progress bar (rank 0)
     controller: ControllerConfig = dataclasses.field(default_factory=ControllerConfig)  # architecture
@@ -328,6 +335,31 @@ def _with_changeable_fields(source: ControllerConfig, target: ControllerConfig) 
     return dataclasses.replace(source, scales=dataclasses.replace(source.scales, **gains), **weightless)
 
 
+def _ensemble_alongside(name: str, trained: torch.nn.Module, device) -> EnsemblePolicy:
+    """The ensemble of the frozen pretrained policy (or an ensemble's members) `name` and the trained policy, last."""
+    partner = pretrained.load_pretrained(name, device=device)
+    partner.requires_grad_(False)  # stays in eval mode too: no dropout in the frozen members
+    members = list(partner.members) if isinstance(partner, EnsemblePolicy) else [partner]
+    try:
+        ensemble = EnsemblePolicy([*members, trained])
+    except ValueError as err:
+        raise ValueError(f"--alongside {name}: {err}") from err
+    ensemble.partner_names = partner.training_info.get("ensemble_of") or [name]
+    return ensemble
+
+
+def _export(shipped: torch.nn.Module, directory: pathlib.Path, training: dict) -> None:
+    """Save the trained policy with `training` as its record; trained alongside others, the whole ensemble."""
+    if not isinstance(shipped, EnsemblePolicy):
+        pretrained.save_policy(shipped, directory, training)
+        return
+    trained = shipped.members[-1]
+    trained.training_info = training
+    member = f"{directory.name}/member_{len(shipped.members) - 1}"
+    names = [*shipped.partner_names, f"a policy trained alongside them ({member})"]
+    pretrained.save_policy(shipped, directory, {"ensemble_of": names, "sim": training["sim"]})
+
+
 def _tensorboard(run_dir: pathlib.Path):
     try:
         from torch.utils.tensorboard import SummaryWriter
@@ -444,6 +476,8 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
     if cfg.symmetrise:
         size = cfg.controller.scales.domain_size
         shipped = SymmetrisedPolicy(policy, task_symmetries(scenario.num_spheres, scenario.fixed_goals, size))
+    if cfg.alongside:
+        shipped = _ensemble_alongside(cfg.alongside, shipped, device)
     model = shipped
     if world_size > 1:
         model = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device] if device.type == "cuda" else None)
@@ -513,7 +547,7 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
                 sim_cfg = worlds[resolution].cfg
                 _save_checkpoint(checkpoint_path, policy, optimizer, iteration + 1, cfg, task, sim_cfg)
                 if cfg.export:
-                    pretrained.save_policy(
+                    _export(
                         shipped,
                         pretrained.PRETRAINED_DIR / cfg.export,
                         {
@@ -537,6 +571,7 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
                             "error_maps_lr_scale": cfg.error_maps_lr_scale,
                             "output_traces_lr_scale": cfg.output_traces_lr_scale,
                             "init_from": init_from,
+                            "alongside": cfg.alongside,
                             "episode_steps": [cfg.min_steps, cfg.max_steps],
                             "high_goal_share": scenario.high_goal_share,
                             "crossed_share": scenario.crossed_share,

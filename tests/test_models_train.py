@@ -1,5 +1,6 @@
 """Training runs on tiny grids: the loss goes down, resume replays exactly, DDP over 2 gloo processes."""
 
+import dataclasses
 import json
 import os
 import pathlib
@@ -12,6 +13,7 @@ import torch
 import sim
 from models import pretrained, train
 from models.controller import ControllerConfig, RecurrentConvController
+from models.ensemble import EnsemblePolicy
 from models.features import FeatureScales
 from models.symmetry import SymmetrisedPolicy, task_symmetries
 from models.tasks import get_task, sample_episodes
@@ -298,6 +300,41 @@ def test_symmetrise_trains_and_exports_the_policy_averaged_over_the_task_symmetr
     logged = read_log(tmp_path)[0]["loss"]
     assert logged == pytest.approx(losses[0], rel=1e-5)
     assert losses[1] != pytest.approx(losses[0], rel=1e-4)  # the plain controller's would differ
+
+
+def test_alongside_trains_a_member_of_an_ensemble_with_the_others_frozen(tmp_path, monkeypatch):
+    monkeypatch.setattr(pretrained, "PRETRAINED_DIR", tmp_path / "pretrained")
+    torch.manual_seed(9)
+    partners = [RecurrentConvController(ControllerConfig()).eval() for _ in range(2)]
+    pretrained.save_policy(EnsemblePolicy(partners), tmp_path / "pair", {"ensemble_of": ["a", "b"]})
+    config = train.TrainConfig(
+        iterations=1, alongside=str(tmp_path / "pair"), export="third", run_dir=str(tmp_path / "run"), **TINY
+    )
+    train.main("keep", config)
+    exported = pretrained.load_policy(tmp_path / "pretrained" / "third")
+    assert isinstance(exported, EnsemblePolicy) and len(exported.members) == 3
+    assert exported.training_info["ensemble_of"][:2] == ["a", "b"]
+    assert exported.members[2].training_info["alongside"] == str(tmp_path / "pair")
+    for partner, saved in zip(partners, exported.members):  # frozen
+        assert all(torch.equal(v, saved.state_dict()[k]) for k, v in partner.state_dict().items())
+    torch.manual_seed(config.seed)
+    trained = RecurrentConvController(ControllerConfig()).train()
+    learnt = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)["policy"]
+    assert not torch.equal(learnt["stem.weight"], trained.state_dict()["stem.weight"])
+
+    # The logged loss is that of the three policies' averaged outputs.
+    scenario = get_task("keep").train
+    world = sim.World(sim.SimConfig(resolution=8, smoke=False), batch_size=2, num_spheres=1)
+    generator = torch.Generator()
+    losses = []
+    for candidate in (EnsemblePolicy([*partners, trained]), trained):
+        train._seed_iteration(config.seed, 0, 0, generator)
+        loss, *_ = train._episode_loss(candidate, world, scenario, config, 0.001, generator, "cpu")
+        losses.append(loss.item())
+    assert read_log(tmp_path / "run")[0]["loss"] == pytest.approx(losses[0], rel=1e-5)
+    assert losses[1] != pytest.approx(losses[0], rel=1e-4)
+    with pytest.raises(ValueError, match="--alongside .*must agree"):
+        train.main("two_objects", dataclasses.replace(config, run_dir=str(tmp_path / "x"), export=None))
 
 
 def test_init_from_carries_the_weights_over_a_changed_observation_gain_dropout_and_reach(tmp_path):
