@@ -2,9 +2,9 @@
 
 Each member keeps its own hidden state and sees the same spheres, so the ensemble costs the members' run time
 together. Unlike a weight average (models.average), the members need not share a config or an ancestor, only
-the number of spheres, the emitter grid and the size of the hidden state (their hidden states travel as one
-tensor, stacked along the batch). Two keep policies that fail on different episodes (metrics.json,
-`failed_episodes`) can hold more spheres together than either alone (models/EXPERIMENTS.md).
+the number of spheres and the emitter grid: their hidden states, of any size, travel as one tensor, each
+episode's rows of every member stacked along the channels. Two keep policies that fail on different episodes
+(metrics.json, `failed_episodes`) can hold more spheres together than either alone (models/EXPERIMENTS.md).
 
     fluid-streams ensemble --policies keep_bptt240_more keep_errmaps --export keep_pair
 
@@ -28,20 +28,14 @@ class EnsemblePolicy(nn.Module):
         first = members[0].config
         for i, member in enumerate(members[1:], start=1):
             c = member.config
-            same = (c.num_spheres, c.scales.grid, c.state_channels) == (
-                first.num_spheres,
-                first.scales.grid,
-                first.state_channels,
-            )
-            if not same:
+            if (c.num_spheres, c.scales.grid) != (first.num_spheres, first.scales.grid):
                 raise ValueError(
-                    f"member {i} controls {c.num_spheres} sphere(s) on a {c.scales.grid}x{c.scales.grid} grid with "
-                    f"{c.state_channels} hidden channels; member 0: {first.num_spheres}, {first.scales.grid}, "
-                    f"{first.state_channels}; ensemble members must agree on these"
+                    f"member {i} controls {c.num_spheres} sphere(s) on a {c.scales.grid}x{c.scales.grid} grid; "
+                    f"member 0: {first.num_spheres}, {first.scales.grid}; ensemble members must agree on these"
                 )
         self.members = nn.ModuleList(members)
-        # Hidden-state rows per episode for each member: 1, or its symmetry count for a SymmetrisedPolicy.
-        self.rows_per_episode = [member.initial_hidden(1).shape[0] for member in members]
+        # Each member's hidden state per episode: rows (1, or the symmetry count of a SymmetrisedPolicy) x channels.
+        self.state_shapes = [tuple(member.initial_hidden(1).shape[:2]) for member in members]
 
     @property
     def config(self):
@@ -49,16 +43,36 @@ class EnsemblePolicy(nn.Module):
         return self.members[0].config
 
     def initial_hidden(self, batch_size: int, device=None, dtype=None) -> torch.Tensor:
-        """The members' initial hidden states, stacked: [sum_m rows_m * batch_size, M_h, G, G]."""
-        return torch.cat([m.initial_hidden(batch_size, device=device, dtype=dtype) for m in self.members])
+        """The members' initial hidden states: [batch_size, sum_m rows_m * channels_m, G, G]."""
+        return self._joined([m.initial_hidden(batch_size, device=device, dtype=dtype) for m in self.members])
 
     def forward(self, positions, velocities, goals, h):
         """positions, velocities, goals: [B, K, 3]; h as initial_hidden(B) -> outputs [B, G, G], h."""
-        batch = positions.shape[0]
-        parts = h.split([rows * batch for rows in self.rows_per_episode])
-        steps = [member(positions, velocities, goals, part) for member, part in zip(self.members, parts)]
+        steps = [member(positions, velocities, goals, part) for member, part in zip(self.members, self._split(h))]
         outputs = torch.stack([u for u, _ in steps]).mean(dim=0)
-        return outputs, torch.cat([h_m for _, h_m in steps])
+        return outputs, self._joined([h_m for _, h_m in steps])
+
+    def _joined(self, states: list[torch.Tensor]) -> torch.Tensor:
+        """Members' states [rows_m * B, channels_m, G, G] (row r of episode b at r * B + b) -> [B, C, G, G]."""
+        per_episode = []
+        for state, (rows, channels) in zip(states, self.state_shapes):
+            g = state.shape[-1]
+            per_episode.append(state.reshape(rows, -1, channels, g, g).transpose(0, 1).flatten(1, 2))
+        return torch.cat(per_episode, dim=1)
+
+    def _split(self, h: torch.Tensor) -> list[torch.Tensor]:
+        """The inverse of _joined."""
+        if h.dim() != 4 or h.shape[1] != sum(rows * channels for rows, channels in self.state_shapes):
+            raise ValueError(
+                f"hidden state must be [B, {sum(r * c for r, c in self.state_shapes)}, G, G] "
+                f"(policy.initial_hidden(batch_size)), got {list(h.shape)}"
+            )
+        parts = h.split([rows * channels for rows, channels in self.state_shapes], dim=1)
+        batch, g = h.shape[0], h.shape[-1]
+        return [
+            part.reshape(batch, rows, channels, g, g).transpose(0, 1).reshape(rows * batch, channels, g, g)
+            for part, (rows, channels) in zip(parts, self.state_shapes)
+        ]
 
 
 def main(policies: list[str], export: str) -> None:

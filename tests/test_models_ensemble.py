@@ -31,11 +31,18 @@ def _steps(policy, steps=3, batch=2):
 
 
 def test_outputs_are_the_mean_of_the_members_each_with_its_own_memory():
-    # A plain controller, one averaged over 8 symmetries (8 hidden rows per episode) and one with error maps.
-    members = [_controller(0), SymmetrisedPolicy(_controller(1), task_symmetries(1)), _controller(2, error_maps=True)]
+    # A plain controller, one averaged over 8 symmetries (8 hidden rows per episode), one with error maps and a
+    # smaller hidden state, and one that carries output traces in its hidden state.
+    members = [
+        _controller(0),
+        SymmetrisedPolicy(_controller(1), task_symmetries(1)),
+        _controller(2, error_maps=True, hidden_channels=8),
+        _controller(3, output_traces=(4.0,)),
+    ]
     torch.nn.init.normal_(members[2].error_stem.weight, std=0.1)
+    torch.nn.init.normal_(members[3].trace_stem.weight, std=0.1)
     pair = EnsemblePolicy(members)
-    assert pair.initial_hidden(2).shape == (2 * (1 + 8 + 1), 16, 8, 8)
+    assert pair.initial_hidden(2).shape == (2, 16 + 8 * 16 + 8 + 17, 8, 8)  # per episode, every member's state
     expected = torch.stack([_steps(m) for m in members]).mean(dim=0)
     torch.testing.assert_close(_steps(pair), expected)
     assert not torch.allclose(_steps(members[0]), expected)
@@ -62,10 +69,9 @@ def test_a_saved_ensemble_loads_with_the_same_outputs(tmp_path):
 def test_unlike_members_and_nested_or_broken_ensembles_are_refused(tmp_path):
     with pytest.raises(ValueError, match="at least two"):
         EnsemblePolicy([_controller(0)])
-    with pytest.raises(ValueError, match="must agree"):
-        EnsemblePolicy([_controller(0), _controller(1, hidden_channels=8)])
-    with pytest.raises(ValueError, match="17 hidden channels.*must agree"):  # the output trace travels in the state
-        EnsemblePolicy([_controller(0), _controller(1, output_traces=(25.0,))])
+    with pytest.raises(ValueError, match=r"hidden state must be \[B, 32, G, G\]"):
+        sphere = torch.full((1, 1, 3), 30.0)
+        EnsemblePolicy([_controller(0), _controller(1)])(sphere, torch.zeros(1, 1, 3), sphere, torch.zeros(1, 16, 8, 8))
     with pytest.raises(ValueError, match="must agree"):
         EnsemblePolicy([_controller(0), _controller(1, num_spheres=2)])
 
