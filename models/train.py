@@ -402,6 +402,13 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
             raise ValueError(f"{scale} must be > 0, got {getattr(cfg, scale)}")
     if not cfg.kick_speed >= 0:
         raise ValueError(f"kick_speed must be >= 0, got {cfg.kick_speed}")
+    if cfg.alongside and cfg.export:
+        partner = pathlib.Path(cfg.alongside) if "/" in cfg.alongside else pretrained.PRETRAINED_DIR / cfg.alongside
+        if partner.resolve() == (pretrained.PRETRAINED_DIR / cfg.export).resolve():
+            raise ValueError(
+                f"--export {cfg.export} would overwrite --alongside {cfg.alongside}, which this run reads (and a "
+                "resumed run reads again); export under another name"
+            )
     if cfg.episodes not in ("train", "eval"):
         raise ValueError(f"episodes must be 'train' or 'eval', got '{cfg.episodes}'")
     scenario = spec.train if cfg.episodes == "train" else spec.eval
@@ -456,7 +463,8 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
             )
         policy.take_over(source)
     policy.to(device).train()
-    # One parameter group per learning-rate scale: the rest of the network's first, as checkpoints expect.
+    # One parameter group for the rest of the network, first (as checkpoints expect), and one for each layer
+    # that learns at a scale of its own.
     scaled_layers = {"error_stem": cfg.error_maps_lr_scale, "trace_stem": cfg.output_traces_lr_scale}
     by_layer: dict[str, list] = {"": []}
     for name, parameter in policy.named_parameters():

@@ -335,6 +335,8 @@ def test_alongside_trains_a_member_of_an_ensemble_with_the_others_frozen(tmp_pat
     assert losses[1] != pytest.approx(losses[0], rel=1e-4)
     with pytest.raises(ValueError, match="--alongside .*must agree"):
         train.main("two_objects", dataclasses.replace(config, run_dir=str(tmp_path / "x"), export=None))
+    with pytest.raises(ValueError, match="would overwrite --alongside third"):
+        train.main("keep", dataclasses.replace(config, run_dir=str(tmp_path / "x"), alongside="third"))
 
 
 def test_init_from_carries_the_weights_over_a_changed_observation_gain_dropout_and_reach(tmp_path):
