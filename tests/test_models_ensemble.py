@@ -69,8 +69,8 @@ def test_a_saved_ensemble_loads_with_the_same_outputs(tmp_path):
 def test_unlike_members_and_nested_or_broken_ensembles_are_refused(tmp_path):
     with pytest.raises(ValueError, match="at least two"):
         EnsemblePolicy([_controller(0)])
+    sphere = torch.full((1, 1, 3), 30.0)
     with pytest.raises(ValueError, match=r"hidden state must be \[B, 32, G, G\]"):
-        sphere = torch.full((1, 1, 3), 30.0)
         EnsemblePolicy([_controller(0), _controller(1)])(sphere, torch.zeros(1, 1, 3), sphere, torch.zeros(1, 16, 8, 8))
     with pytest.raises(ValueError, match="must agree"):
         EnsemblePolicy([_controller(0), _controller(1, num_spheres=2)])
