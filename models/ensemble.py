@@ -39,7 +39,7 @@ class EnsemblePolicy(nn.Module):
 
     @property
     def config(self):
-        """The first member's ControllerConfig (the members agree on what the callers read of it)."""
+        """The first member's ControllerConfig: the members agree on its spheres and grid, not on the rest."""
         return self.members[0].config
 
     def initial_hidden(self, batch_size: int, device=None, dtype=None) -> torch.Tensor:

@@ -165,13 +165,18 @@ def available() -> list[str]:
     return sorted(p.name for p in PRETRAINED_DIR.iterdir() if (p / CONFIG_FILE).is_file())
 
 
+def policy_directory(name: str) -> pathlib.Path:
+    """The directory of a shipped policy by name ("keep", "move", "two_objects", "energy"), or one by path."""
+    if name in available():
+        return PRETRAINED_DIR / name
+    if "/" in name and pathlib.Path(name).is_dir():
+        return pathlib.Path(name)
+    raise ValueError(f"no pretrained policy '{name}'; available: {available()} (or give a directory path)")
+
+
 def load_pretrained(name: str, device="cpu") -> RecurrentConvController | SymmetrisedPolicy | EnsemblePolicy:
     """A shipped policy by name ("keep", "move", "two_objects", "energy"), or a policy directory by path."""
-    if name in available():
-        return load_policy(PRETRAINED_DIR / name, device=device)
-    if "/" in name and pathlib.Path(name).is_dir():
-        return load_policy(name, device=device)
-    raise ValueError(f"no pretrained policy '{name}'; available: {available()} (or give a directory path)")
+    return load_policy(policy_directory(name), device=device)
 
 
 def load_controller(name: str, device="cpu") -> RecurrentConvController | SymmetrisedPolicy:

@@ -80,7 +80,8 @@ def task_symmetries(num_spheres: int, fixed_goals=None, domain_size: float = 100
 class SymmetrisedPolicy(nn.Module):
     """policy(positions, velocities, goals, h) -> (outputs, h), averaged over `symmetries`.
 
-    Same call as the wrapped controller; its hidden state stacks one per symmetry: [S * B, M_h, G, G].
+    Same call as the wrapped controller; its hidden state stacks one per symmetry: [S * B, C, G, G], C the
+    controller's state channels (M_h, plus its output traces).
     """
 
     def __init__(self, policy: nn.Module, symmetries: list[Symmetry]):
@@ -104,7 +105,7 @@ class SymmetrisedPolicy(nn.Module):
         return self.policy.initial_hidden(len(self.symmetries) * batch_size, device=device, dtype=dtype)
 
     def forward(self, positions, velocities, goals, h):
-        """positions, velocities, goals: [B, K, 3]; h: [S * B, M_h, G, G] -> outputs [B, G, G], h."""
+        """positions, velocities, goals: [B, K, 3]; h: [S * B, C, G, G] -> outputs [B, G, G], h."""
         size = self.config.scales.domain_size
         frames = [
             (

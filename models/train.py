@@ -403,8 +403,7 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
     if not cfg.kick_speed >= 0:
         raise ValueError(f"kick_speed must be >= 0, got {cfg.kick_speed}")
     if cfg.alongside and cfg.export:
-        partner = pathlib.Path(cfg.alongside) if "/" in cfg.alongside else pretrained.PRETRAINED_DIR / cfg.alongside
-        if partner.resolve() == (pretrained.PRETRAINED_DIR / cfg.export).resolve():
+        if pretrained.policy_directory(cfg.alongside).resolve() == (pretrained.PRETRAINED_DIR / cfg.export).resolve():
             raise ValueError(
                 f"--export {cfg.export} would overwrite --alongside {cfg.alongside}, which this run reads (and a "
                 "resumed run reads again); export under another name"
