@@ -61,13 +61,16 @@ def rollout(
     push_step: int = 0,
     calm_step: int | None = None,
     forget_step: int | None = None,
+    freeze_step: int | None = None,
 ):
     """Run B episodes for `steps` steps. Returns positions [B, T+1, K, 3] and outputs [B, T, G, G].
 
     push: None, or velocity kicks [B, K, 3] (models.tasks.random_pushes) added to the spheres before step
     `push_step`. calm_step: before this step the fluid is set at rest (`calmed`); forget_step: before this step
     the policy's hidden state is reset to its initial value. Both are diagnostics: does a failure lie in the
-    fluid the policy cannot see, or in what the policy remembers?
+    fluid the policy cannot see, or in what the policy remembers? freeze_step: from this step on the emitters
+    keep the outputs of the step before, the policy no longer consulted (a diagnostic: does a held sphere stay
+    where it is in a flow that no longer answers it?).
     """
     goals = episodes.goals.to(world.device, world.dtype)
     state = start_state(world, episodes)
@@ -80,7 +83,8 @@ def rollout(
             state = calmed(world, state)
         if step == forget_step:
             h = policy.initial_hidden(world.batch_size)
-        u, h = policy(state.positions, state.velocities, goals, h)
+        if freeze_step is None or step < freeze_step:
+            u, h = policy(state.positions, state.velocities, goals, h)
         state = world.step(state, u)
         positions.append(state.positions)
         outputs.append(u)
@@ -174,6 +178,7 @@ def main(
     push_step: int = 300,
     calm_step: int | None = None,
     forget_step: int | None = None,
+    freeze_step: int | None = None,
 ) -> dict:
     """Evaluate a policy on a task and write results/<task>/metrics.json and figures.
 
@@ -203,6 +208,8 @@ def main(
             does the policy fail because of a flow it cannot see?); None: never.
         forget_step: before this step reset the policy's hidden state to its initial value (a diagnostic:
             does it fail because of what it remembers?); None: never.
+        freeze_step: from this step on every emitter keeps its output of the step before (a diagnostic: does
+            a held sphere hover on without feedback?); None: never.
     """
     spec = get_task(task)
     if not push_speed >= 0:
@@ -212,6 +219,9 @@ def main(
     for name, value in (("calm_step", calm_step), ("forget_step", forget_step)):
         if value is not None and not 0 <= value < max(steps, long_steps):
             raise ValueError(f"{name} must be in [0, {max(steps, long_steps)}) or None, got {value}")
+    if freeze_step is not None and not 1 <= freeze_step < max(steps, long_steps):
+        # the emitters keep the outputs of the step before, so the policy must have chosen some
+        raise ValueError(f"freeze_step must be in [1, {max(steps, long_steps)}) or None, got {freeze_step}")
     torch.set_num_threads(threads)
     net = load_pretrained(policy or spec.policy, device=device)
     if net.config.num_spheres != spec.eval.num_spheres:
@@ -257,6 +267,7 @@ def main(
             push_step=push_step,
             calm_step=calm_step,
             forget_step=forget_step,
+            freeze_step=freeze_step,
         )
         positions.append(p)
         outputs.append(u)
@@ -274,6 +285,7 @@ def main(
         "push": {"speed": push_speed, "step": push_step} if push_speed > 0 else None,
         "calm_step": calm_step,
         "forget_step": forget_step,
+        "freeze_step": freeze_step,
         "emitter_reach": [net.config.emitter_reach, net.config.emitter_reach_ramp],
         "wall_seconds": round(time.monotonic() - began, 1),
         "sim_mismatch": mismatch,

@@ -10,6 +10,11 @@ eq. (loss) through the last `backprop_steps` (truncated BPTT):
     L = |x_N - g|^2 + alpha * sum_k |x_k - g|^2 + beta * sum_k |u_k|^2,   alpha = w / N, w = 1,
 
 summed over spheres, averaged over the batch, k running over the backpropagated window of N steps.
+`--distance-norm absolute` replaces |x - g|^2 in both distance terms by |x - g| (not in the paper; smoothed by
+DISTANCE_SMOOTHING units at the goal so that its gradient stays finite): the square's gradient fades with the
+error, so against an approach of tens of units a held sphere's wandering by a unit or two costs next to nothing,
+and that wandering is most of the shipped move's path excess (README, Results); the norm pulls as hard at one
+unit from the goal as at forty.
 `--path-weight w` sets the running term's weight (not in the paper, whose w is 1): with w > 1 a window's mean
 error weighs more than its last step's, so a sphere delivered sooner scores better than one delivered at the end.
 `--energy-norm absolute` replaces the energy term by beta * sum_k sum_i u_k,i (not in the paper): the outputs
@@ -109,6 +114,7 @@ class TrainConfig:
     stillness_radius: float = 10.0  # distance from the goal, units, within which the stillness term counts
     stillness_norm: Literal["squared", "absolute"] = "squared"  # weigh |v_k|^2, or |v_k| (the path length)
     goal_error: Literal["distance", "side"] = "distance"  # |x - g|^2 (paper), or two objects' shortfall of its side
+    distance_norm: Literal["squared", "absolute"] = "squared"  # the goal error squared (paper), or its norm
     side_margin: float = 5.0  # goal_error "side": a sphere counts as delivered this far past its side line, units
     path_weight: float = 1.0  # w in alpha = w / N, the running error term's weight (the paper's w = 1)
     kick_speed: float = 0.0  # > 0: push each sphere at the window's start, random direction, speed in [0, this]
@@ -132,6 +138,18 @@ class TrainConfig:
     export: str | None = None  # also save the policy to models/pretrained/<export>/ at every checkpoint
     progress: bool = True  # tqdm progress bar (rank 0)
     controller: ControllerConfig = dataclasses.field(default_factory=ControllerConfig)  # architecture
+
+
+DISTANCE_SMOOTHING = 0.1  # units: distance_norm "absolute" is sqrt(error^2 + this^2) - this
+
+
+def goal_error_term(positions: torch.Tensor, goals: torch.Tensor, cfg: TrainConfig) -> torch.Tensor:
+    """[B, K]: the loss's distance term per sphere, squared_goal_error or (cfg.distance_norm "absolute") its
+    square root, smoothed at zero."""
+    squared = squared_goal_error(positions, goals, cfg)
+    if cfg.distance_norm == "squared":
+        return squared
+    return (squared + DISTANCE_SMOOTHING**2).sqrt() - DISTANCE_SMOOTHING
 
 
 def squared_goal_error(positions: torch.Tensor, goals: torch.Tensor, cfg: TrainConfig) -> torch.Tensor:
@@ -178,7 +196,7 @@ def _episode_loss(
         state = pushed(state, random_pushes(state.velocities.shape[:2], 0.0, cfg.kick_speed, generator))
 
     window = min(cfg.backprop_steps, steps)
-    path = torch.zeros(cfg.batch_size, device=device, dtype=dtype)  # sum_k |x_k - g|^2 (or the side error), [B]
+    path = torch.zeros(cfg.batch_size, device=device, dtype=dtype)  # sum_k goal_error_term, [B]
     energy = torch.zeros_like(path)  # sum_k |u_k|^2 or sum_k |u_k|_1 (cfg.energy_norm), [B]
     volume = torch.zeros_like(path)  # sum_k mean(u_k), [B]
     change = torch.zeros_like(path)  # sum_k |u_k - u_{k-1}|^2, [B]
@@ -191,7 +209,7 @@ def _episode_loss(
         # Only the simulator step is recomputed: DDP's forward must not rerun inside the backward pass.
         state = advance(world, state, outputs, recompute=cfg.recompute_physics)
         squared = ((state.positions - goals) ** 2).sum(dim=-1)  # [B, K]
-        path = path + squared_goal_error(state.positions, goals, cfg).sum(dim=1)
+        path = path + goal_error_term(state.positions, goals, cfg).sum(dim=1)
         if cfg.excursion > 0:  # the clamp keeps the norm's gradient finite at the goal itself
             beyond = torch.relu(squared.clamp_min(1e-12).sqrt() - cfg.excursion_radius)
             excursion = excursion + (beyond**2).sum(dim=1)
@@ -208,7 +226,7 @@ def _episode_loss(
             change_mean = change_mean + difference.detach().abs().mean(dim=(1, 2))
             changes += 1
         previous = outputs
-    final = squared_goal_error(state.positions, goals, cfg).sum(dim=1)  # [B]
+    final = goal_error_term(state.positions, goals, cfg).sum(dim=1)  # [B]
     shaping = cfg.excursion * excursion + cfg.stillness * motion
     loss = (final + (cfg.path_weight * path + shaping) / window + beta * energy + cfg.smoothness * change).mean()
     return loss, (state.positions - goals).detach().norm(dim=-1), volume / window, change_mean / max(changes, 1)
@@ -388,7 +406,7 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
         raise ValueError(f"side_margin must be >= 0, got {cfg.side_margin}")
     if not cfg.path_weight >= 0:
         raise ValueError(f"path_weight must be >= 0, got {cfg.path_weight}")
-    for norm in ("energy_norm", "stillness_norm"):
+    for norm in ("energy_norm", "stillness_norm", "distance_norm"):
         if getattr(cfg, norm) not in ("squared", "absolute"):
             raise ValueError(f"{norm} must be 'squared' or 'absolute', got '{getattr(cfg, norm)}'")
     if not cfg.smoothness >= 0:
@@ -572,6 +590,7 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
                             "kick_speed": cfg.kick_speed,
                             "start_pool": [cfg.start_pool, cfg.pool_share],
                             "goal_error": [cfg.goal_error, cfg.side_margin],
+                            "distance_norm": cfg.distance_norm,
                             "path_weight": cfg.path_weight,
                             "lr": cfg.lr,
                             "lr_final": cfg.lr_final,

@@ -133,7 +133,7 @@ def test_a_push_changes_the_episodes_only_from_its_step(policy_dir, tmp_path):
         run(policy_dir, tmp_path / "bad", long_steps=0, push_speed=-1.0)
 
 
-def test_calming_the_fluid_or_resetting_the_hidden_state_changes_the_episodes_only_from_its_step(policy_dir, tmp_path):
+def test_calming_resetting_or_freezing_changes_the_episodes_only_from_its_step(policy_dir, tmp_path):
     policy = models.load_pretrained(policy_dir)
     drawn = sample_episodes(get_task("move").eval, 3, torch.Generator().manual_seed(2))
     world = sim.World(sim.SimConfig(resolution=8, smoke=False), batch_size=3)
@@ -154,8 +154,17 @@ def test_calming_the_fluid_or_resetting_the_hidden_state_changes_the_episodes_on
     assert still.step == state.step and torch.equal(still.positions, state.positions)
     assert still.velocity_z.abs().max() == 0 and state.velocity_z.abs().max() > 0
 
+    frozen, frozen_outputs = evaluate.rollout(policy, world, drawn, 12, freeze_step=6)
+    torch.testing.assert_close(frozen[:, :7], plain[:, :7])
+    assert torch.equal(frozen_outputs[:, 6:], frozen_outputs[:, 5:6].expand(-1, 6, -1, -1))
+    assert not torch.allclose(frozen_outputs[:, 6:], plain_outputs[:, 6:])
+
     result = run(policy_dir, tmp_path / "calm", long_steps=0, calm_step=5, forget_step=7)
     assert result["calm_step"] == 5 and result["forget_step"] == 7
     for name in ("calm_step", "forget_step"):
         with pytest.raises(ValueError, match=f"{name} must be in"):
             run(policy_dir, tmp_path / "late", long_steps=0, **{name: 10})
+    assert run(policy_dir, tmp_path / "frozen", long_steps=0, freeze_step=5)["freeze_step"] == 5
+    for step in (0, 10):
+        with pytest.raises(ValueError, match="freeze_step must be in"):
+            run(policy_dir, tmp_path / "bad_freeze", long_steps=0, freeze_step=step)

@@ -234,6 +234,22 @@ def test_side_goal_error_counts_only_the_way_left_to_each_spheres_side():
         train.main("two_objects", train.TrainConfig(goal_error="side", side_margin=-1.0, **TINY))
 
 
+def test_absolute_distance_norm_pulls_as_hard_near_the_goal_as_far_from_it():
+    goals = torch.zeros(1, 2, 3)
+    positions = torch.tensor([[[3.0, 4.0, 0.0], [0.0, 0.0, 0.0]]], requires_grad=True)
+    absolute = train.goal_error_term(positions, goals, train.TrainConfig(distance_norm="absolute"))
+    assert absolute[0, 0].item() == pytest.approx(5.0, abs=train.DISTANCE_SMOOTHING)
+    assert absolute[0, 1].item() == 0.0
+    (gradient,) = torch.autograd.grad(absolute.sum(), positions)
+    assert gradient[0, 0].norm().item() == pytest.approx(1.0, rel=1e-3)  # the square's would be 10
+    assert gradient[0, 1].tolist() == [0.0, 0.0, 0.0]  # finite at the goal itself
+    assert train.goal_error_term(positions, goals, train.TrainConfig())[0, 0].item() == pytest.approx(25.0)
+    # move starts tens of units from its goal, where the norm is far below the square
+    assert _shaped_loss("move", distance_norm="absolute") < _shaped_loss("move") / 5
+    with pytest.raises(ValueError, match="distance_norm must be 'squared' or 'absolute'"):
+        train.main("move", train.TrainConfig(distance_norm="cubed", **TINY))
+
+
 def test_path_weight_scales_only_the_running_error_term():
     def loss(weight):  # move starts on the table, far from the goal: every step's error counts
         return _shaped_loss("move", path_weight=weight)
