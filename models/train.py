@@ -31,6 +31,10 @@ sphere, not its way there, makes most of the shipped move's path excess (README,
 to 0 at R so that the way to the goal is not slowed. `--stillness-norm absolute` weighs |v_k| instead of
 |v_k|^2 (the path length itself, per unit time): the square's gradient vanishes with the speed, so it hardly
 sees an arrived sphere's slow drift (a few units over hundreds of steps), which is what the path excess counts.
+`--stillness-detach` stops the gradient through the fading weight: its gradient pushes a moving sphere away from
+the goal with a force sigma * |v| / R per step, against the distance term's 1 (absolute norm), and at sigma 300,
+R 10 and an arrived sphere's |v| of about 0.05 units per time the push is the stronger (README, Results); detached,
+the term asks only for a slower sphere.
 `--kick-speed S` pushes every sphere at the start of the backpropagated window, in a random direction at a
 speed uniform in [0, S] units per time (not in the paper; 0 by default): the keep policy fails by drifting off a
 goal it has held for hundreds of steps (README, Results), but its windows mostly start with a sphere already
@@ -113,6 +117,7 @@ class TrainConfig:
     stillness: float = 0.0  # weight sigma of (1/N) sum_k max(1 - |x_k - g| / stillness_radius, 0) |v_k|^2
     stillness_radius: float = 10.0  # distance from the goal, units, within which the stillness term counts
     stillness_norm: Literal["squared", "absolute"] = "squared"  # weigh |v_k|^2, or |v_k| (the path length)
+    stillness_detach: bool = False  # no gradient through the weight max(1 - |x_k - g| / R, 0): it pushes outward
     goal_error: Literal["distance", "side"] = "distance"  # |x - g|^2 (paper), or two objects' shortfall of its side
     distance_norm: Literal["squared", "absolute"] = "squared"  # the goal error squared (paper), or its norm
     side_margin: float = 5.0  # goal_error "side": a sphere counts as delivered this far past its side line, units
@@ -161,6 +166,23 @@ def squared_goal_error(positions: torch.Tensor, goals: torch.Tensor, cfg: TrainC
     x, left = positions[..., 0], goals[..., 0] < (LEFT_SIDE + RIGHT_SIDE) / 2
     shortfall = torch.where(left, x - (LEFT_SIDE - cfg.side_margin), (RIGHT_SIDE + cfg.side_margin) - x)
     return torch.relu(shortfall) ** 2
+
+
+def stillness_term(
+    positions: torch.Tensor, velocities: torch.Tensor, goals: torch.Tensor, cfg: TrainConfig
+) -> torch.Tensor:
+    """[B]: one step's sum over spheres of max(1 - |x - g| / R, 0) * |v|^2 (or |v|, cfg.stillness_norm).
+
+    positions, velocities, goals: [B, K, 3]. With cfg.stillness_detach the weight passes no gradient, so the term
+    cannot be lowered by moving a sphere away from its goal, only by slowing it.
+    """
+    distance = ((positions - goals) ** 2).sum(dim=-1).clamp_min(1e-12).sqrt()  # [B, K]
+    nearness = torch.relu(1.0 - distance / cfg.stillness_radius)  # [B, K]
+    if cfg.stillness_detach:
+        nearness = nearness.detach()
+    speed_squared = (velocities**2).sum(dim=-1)  # [B, K]
+    speed = speed_squared if cfg.stillness_norm == "squared" else speed_squared.clamp_min(1e-12).sqrt()
+    return (nearness * speed).sum(dim=1)
 
 
 def _episode_loss(
@@ -214,10 +236,7 @@ def _episode_loss(
             beyond = torch.relu(squared.clamp_min(1e-12).sqrt() - cfg.excursion_radius)
             excursion = excursion + (beyond**2).sum(dim=1)
         if cfg.stillness > 0:
-            nearness = torch.relu(1.0 - squared.clamp_min(1e-12).sqrt() / cfg.stillness_radius)  # [B, K]
-            speed_squared = (state.velocities**2).sum(dim=-1)  # [B, K]
-            speed = speed_squared if cfg.stillness_norm == "squared" else speed_squared.clamp_min(1e-12).sqrt()
-            motion = motion + (nearness * speed).sum(dim=1)
+            motion = motion + stillness_term(state.positions, state.velocities, goals, cfg)
         energy = energy + (outputs**2 if cfg.energy_norm == "squared" else outputs).sum(dim=(1, 2))
         volume = volume + outputs.detach().mean(dim=(1, 2))
         if previous is not None:
@@ -587,6 +606,7 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
                             "excursion": [cfg.excursion, cfg.excursion_radius],
                             "stillness": [cfg.stillness, cfg.stillness_radius],
                             "stillness_norm": cfg.stillness_norm,
+                            "stillness_detach": cfg.stillness_detach,
                             "kick_speed": cfg.kick_speed,
                             "start_pool": [cfg.start_pool, cfg.pool_share],
                             "goal_error": [cfg.goal_error, cfg.side_margin],

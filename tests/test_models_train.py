@@ -210,6 +210,29 @@ def test_absolute_stillness_weighs_the_speed_not_its_square():
         train.main("move", train.TrainConfig(stillness_norm="cubic", **TINY))
 
 
+def test_detached_stillness_slows_a_sphere_without_pushing_it_off_the_goal():
+    goals = torch.tensor([[[50.0, 50.0, 30.0]]], dtype=torch.float64)
+
+    def gradients(detach):
+        positions = torch.tensor([[[53.0, 54.0, 30.0]]], dtype=torch.float64, requires_grad=True)  # 5 from the goal
+        velocities = torch.tensor([[[0.03, 0.0, -0.04]]], dtype=torch.float64, requires_grad=True)
+        cfg = train.TrainConfig(stillness=1.0, stillness_norm="absolute", stillness_detach=detach)  # radius 10
+        term = train.stillness_term(positions, velocities, goals, cfg)
+        assert term.item() == pytest.approx(0.5 * 0.05)  # nearness 1 - 5/10 times the speed
+        position_grad, velocity_grad = torch.autograd.grad(term.sum(), (positions, velocities), allow_unused=True)
+        unused = position_grad is None  # detached, the positions are not in the graph at all
+        return (torch.zeros(3, dtype=torch.float64) if unused else position_grad[0, 0]), velocity_grad[0, 0]
+
+    position_grad, velocity_grad = gradients(detach=False)
+    # descending the undetached term moves the sphere along x - g, away from its goal, by |v| / R per unit weight
+    away = torch.tensor([3.0, 4.0, 0.0], dtype=torch.float64) / 5.0
+    assert torch.allclose(-position_grad, 0.05 / 10.0 * away)
+    detached_position_grad, detached_velocity_grad = gradients(detach=True)
+    assert torch.equal(detached_position_grad, torch.zeros(3, dtype=torch.float64))
+    assert torch.allclose(detached_velocity_grad, velocity_grad)  # both ask the same slowing-down
+    assert _shaped_loss("keep", stillness=1.0, stillness_detach=True) == _shaped_loss("keep", stillness=1.0)
+
+
 def test_kick_changes_the_window_seeded():
     plain = _shaped_loss("keep")
     assert _shaped_loss("keep", kick_speed=0.0) == plain
