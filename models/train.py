@@ -33,8 +33,8 @@ to 0 at R so that the way to the goal is not slowed. `--stillness-norm absolute`
 sees an arrived sphere's slow drift (a few units over hundreds of steps), which is what the path excess counts.
 `--stillness-detach` stops the gradient through the fading weight: its gradient pushes a moving sphere away from
 the goal with a force sigma * |v| / R per step, against the distance term's 1 (absolute norm), and at sigma 300,
-R 10 and an arrived sphere's |v| of about 0.05 units per time the push is the stronger (README, Results); detached,
-the term asks only for a slower sphere.
+R 10 and an arrived sphere's |v| of about 0.05 units per time the push is the stronger (models/EXPERIMENTS.md);
+detached, the term asks only for a slower sphere.
 `--kick-speed S` pushes every sphere at the start of the backpropagated window, in a random direction at a
 speed uniform in [0, S] units per time (not in the paper; 0 by default): the keep policy fails by drifting off a
 goal it has held for hundreds of steps (README, Results), but its windows mostly start with a sphere already
