@@ -25,6 +25,7 @@ GOAL_HIGH = (85.0, 85.0, 50.0)
 TABLE_MARGIN = 10.0  # table starts keep the sphere's centre this far from the table's edges
 MAX_START_SPEED = 1.0  # moving starts: each velocity component uniform in +-this (units / time)
 AIR_HEIGHT = (15.0, 60.0)  # in-the-air starts: centre height range
+HEAD_ON_GAP = 20.0  # two spheres (radius 10) closer than this in y cannot pass in x without one stepping aside
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,6 +41,7 @@ class Scenario:
     wind_share: float = 1.0  # share of episodes with wind (the others have none)
     high_goal_share: float = 0.0  # share of episodes whose goal z is drawn from the upper half of the range only
     crossed_share: float | None = None  # two spheres: share starting crossed (x1 > x2); None: as drawn (~half)
+    head_on_share: float = 0.0  # two spheres: share whose sphere 2 is moved to within HEAD_ON_GAP of sphere 1 in y
 
 
 @dataclasses.dataclass(frozen=True)
@@ -146,6 +148,20 @@ def _air_positions(batch, spheres, domain_size, generator) -> torch.Tensor:
     )
 
 
+def _head_on(positions, in_air, share: float, radius: float, domain_size: float, generator) -> torch.Tensor:
+    """positions [B, 2, 3] with a share of the episodes' sphere 2 moved in y to within HEAD_ON_GAP of sphere 1,
+    inside its start kind's range (in_air [B]); an episode where that would overlap the spheres keeps its draw."""
+    b = positions.shape[0]
+    chosen = torch.rand(b, generator=generator, dtype=torch.float64) < share
+    offset = _uniform((b,), -HEAD_ON_GAP, HEAD_ON_GAP, generator)
+    margin = torch.where(in_air, TABLE_MARGIN + 5, TABLE_MARGIN)
+    y = torch.maximum(torch.minimum(positions[:, 0, 1] + offset, domain_size - margin), margin)
+    moved = positions.clone()
+    moved[:, 1, 1] = y
+    apart = (moved[:, 0] - moved[:, 1]).norm(dim=-1) >= 2 * radius + 1.0
+    return torch.where((chosen & apart)[:, None, None], moved, positions)
+
+
 def random_pushes(shape, low: float, high: float, generator: torch.Generator) -> torch.Tensor:
     """Velocity kicks [B, K, 3] for shape (B, K) (float64): directions uniform on the sphere, speeds uniform in
     [low, high] (units / time), for training and testing recovery from a disturbance."""
@@ -179,6 +195,8 @@ def sample_episodes(
         raise ValueError(f"high_goal_share must be in [0, 1], got {scenario.high_goal_share}")
     if scenario.crossed_share is not None and not (k == 2 and 0.0 <= scenario.crossed_share <= 1.0):
         raise ValueError(f"crossed_share needs two spheres and a share in [0, 1], got {scenario.crossed_share} for {k}")
+    if scenario.head_on_share and not (k == 2 and 0.0 <= scenario.head_on_share <= 1.0):
+        raise ValueError(f"head_on_share needs two spheres and a share in [0, 1], got {scenario.head_on_share} for {k}")
     if scenario.fixed_goals is not None:
         if len(scenario.fixed_goals) != k:
             raise ValueError(f"scenario has {k} spheres but {len(scenario.fixed_goals)} fixed goals")
@@ -216,4 +234,6 @@ def sample_episodes(
         swap = (crossed != starts_crossed(positions))[:, None, None]  # [B, 1, 1]
         positions = torch.where(swap, positions.flip(1), positions)
         velocities = torch.where(swap, velocities.flip(1), velocities)
+    if scenario.head_on_share:  # drawn after the order, so the crossed share holds and nothing before it changes
+        positions = _head_on(positions, kind == 2, scenario.head_on_share, sphere_radius, domain_size, generator)
     return Episodes(positions=positions, velocities=velocities, goals=goals, wind=wind)

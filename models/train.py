@@ -35,6 +35,12 @@ sees an arrived sphere's slow drift (a few units over hundreds of steps), which 
 the goal with a force sigma * |v| / R per step, against the distance term's 1 (absolute norm), and at sigma 300,
 R 10 and an arrived sphere's |v| of about 0.05 units per time the push is the stronger (models/EXPERIMENTS.md);
 detached, the term asks only for a slower sphere.
+`--passing P` adds (P / N) * sum_k max(W - s_k, 0)^2 per pair of spheres not yet past each other, W =
+`--passing-width`, s_k their separation across x (in y and z; not in the paper; 0 by default): two_objects fails
+mostly where the spheres start crossed and head-on, a few units apart in y, and its distance terms pull each sphere
+straight at the other, so nothing in the loss asks for the detour that lets them pass. A pair counts while the
+sphere bound left (the lower goal x) stands right of the other, fading out over a diameter once it has passed;
+that weight passes no gradient, so the term asks the pair to step aside, not to back away from each other.
 `--kick-speed S` pushes every sphere at the start of the backpropagated window, in a random direction at a
 speed uniform in [0, S] units per time (not in the paper; 0 by default): the keep policy fails by drifting off a
 goal it has held for hundreds of steps (README, Results), but its windows mostly start with a sphere already
@@ -118,6 +124,9 @@ class TrainConfig:
     stillness_radius: float = 10.0  # distance from the goal, units, within which the stillness term counts
     stillness_norm: Literal["squared", "absolute"] = "squared"  # weigh |v_k|^2, or |v_k| (the path length)
     stillness_detach: bool = False  # no gradient through the weight max(1 - |x_k - g| / R, 0): it pushes outward
+    passing: float = 0.0  # weight P of (1/N) sum_k max(passing_width - s_k, 0)^2, s_k: separation in y, z of a
+    # pair of spheres not yet past each other in x (passing_term)
+    passing_width: float = 25.0  # the separation across x, units, that a crossing pair is asked for (2 radii + 5)
     goal_error: Literal["distance", "side"] = "distance"  # |x - g|^2 (paper), or two objects' shortfall of its side
     distance_norm: Literal["squared", "absolute"] = "squared"  # the goal error squared (paper), or its norm
     side_margin: float = 5.0  # goal_error "side": a sphere counts as delivered this far past its side line, units
@@ -128,6 +137,7 @@ class TrainConfig:
     episodes: str = "train"  # "train": the task's training mix of starts and winds; "eval": its evaluated
     high_goal_share: float | None = None  # share of episodes with goal z in the upper half; None: the task's (0)
     crossed_share: float | None = None  # two objects: share of starts with sphere 1 right of sphere 2; None: ~half
+    head_on_share: float | None = None  # two objects: share of starts moved head-on (models.tasks); None: the task's
     symmetrise: bool = False  # train the policy averaged over the task's symmetries (models.symmetry), as shipped
     seed: int = 0  # seeds the initial weights and every iteration's episodes
     device: str = "auto"  # "auto" (cuda if available), "cpu", "cuda", "cuda:N"
@@ -185,6 +195,22 @@ def stillness_term(
     return (nearness * speed).sum(dim=1)
 
 
+def passing_term(positions: torch.Tensor, goals: torch.Tensor, radius: float, cfg: TrainConfig) -> torch.Tensor:
+    """[B]: one step's sum over sphere pairs still to pass each other of max(W - s, 0)^2, W = cfg.passing_width.
+
+    positions, goals: [B, K, 3]. A pair (i, j) with i's goal left of j's (lower x) has to pass while i stands right
+    of j; its weight is 1 there and fades to 0 as i gets a diameter (2 radius) past j, and is detached, so that
+    the gradient moves the pair apart only across x. s is the pair's separation in the y-z plane.
+    """
+    x, goal_x = positions[..., 0], goals[..., 0]  # [B, K]
+    bound_left_of = goal_x[:, :, None] < goal_x[:, None, :]  # [B, K, K]: i's goal left of j's
+    ahead = (x[:, :, None] - x[:, None, :]).detach() / (2 * radius)  # [B, K, K]: x_i - x_j in diameters
+    weight = (ahead + 1).clamp(0, 1) * bound_left_of
+    across = positions[..., 1:]  # [B, K, 2]: y, z
+    separation = ((across[:, :, None] - across[:, None, :]) ** 2).sum(dim=-1).add(1e-12).sqrt()  # [B, K, K]
+    return (weight * torch.relu(cfg.passing_width - separation) ** 2).sum(dim=(1, 2))
+
+
 def _episode_loss(
     policy, world: sim.World, scenario: Scenario, cfg: TrainConfig, beta: float, generator, device, pool=None
 ):
@@ -225,6 +251,7 @@ def _episode_loss(
     change_mean = torch.zeros_like(path)  # sum_k mean(|u_k - u_{k-1}|), [B]
     excursion = torch.zeros_like(path)  # sum_k max(|x_k - g| - r, 0)^2, [B]
     motion = torch.zeros_like(path)  # sum_k max(1 - |x_k - g| / R, 0) |v_k|^2 or |v_k| (cfg.stillness_norm), [B]
+    crowding = torch.zeros_like(path)  # sum_k passing_term, [B]
     changes = 0  # terms in those sums: one fewer than the window's steps without a warm-up
     for _ in range(window):
         outputs, h = policy(state.positions, state.velocities, goals, h)  # [B, G, G]
@@ -237,6 +264,8 @@ def _episode_loss(
             excursion = excursion + (beyond**2).sum(dim=1)
         if cfg.stillness > 0:
             motion = motion + stillness_term(state.positions, state.velocities, goals, cfg)
+        if cfg.passing > 0:
+            crowding = crowding + passing_term(state.positions, goals, world.cfg.sphere_radius, cfg)
         energy = energy + (outputs**2 if cfg.energy_norm == "squared" else outputs).sum(dim=(1, 2))
         volume = volume + outputs.detach().mean(dim=(1, 2))
         if previous is not None:
@@ -246,7 +275,7 @@ def _episode_loss(
             changes += 1
         previous = outputs
     final = goal_error_term(state.positions, goals, cfg).sum(dim=1)  # [B]
-    shaping = cfg.excursion * excursion + cfg.stillness * motion
+    shaping = cfg.excursion * excursion + cfg.stillness * motion + cfg.passing * crowding
     loss = (final + (cfg.path_weight * path + shaping) / window + beta * energy + cfg.smoothness * change).mean()
     return loss, (state.positions - goals).detach().norm(dim=-1), volume / window, change_mean / max(changes, 1)
 
@@ -434,6 +463,8 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
         raise ValueError(f"excursion and excursion_radius must be >= 0, got {cfg.excursion}, {cfg.excursion_radius}")
     if not (cfg.stillness >= 0 and cfg.stillness_radius > 0):
         raise ValueError(f"need stillness >= 0 and stillness_radius > 0, got {cfg.stillness}, {cfg.stillness_radius}")
+    if not (cfg.passing >= 0 and cfg.passing_width > 0):
+        raise ValueError(f"need passing >= 0 and passing_width > 0, got {cfg.passing}, {cfg.passing_width}")
     for scale in ("error_maps_lr_scale", "output_traces_lr_scale"):
         if not getattr(cfg, scale) > 0:
             raise ValueError(f"{scale} must be > 0, got {getattr(cfg, scale)}")
@@ -452,6 +483,10 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
         scenario = dataclasses.replace(scenario, high_goal_share=cfg.high_goal_share)
     if cfg.crossed_share is not None:
         scenario = dataclasses.replace(scenario, crossed_share=cfg.crossed_share)
+    if cfg.head_on_share is not None:
+        scenario = dataclasses.replace(scenario, head_on_share=cfg.head_on_share)
+    if cfg.passing > 0 and scenario.num_spheres < 2:
+        raise ValueError(f"passing needs two or more spheres to pass each other; task '{task}' has one")
     if not 0.0 <= cfg.pool_share <= 1.0:
         raise ValueError(f"pool_share must be in [0, 1], got {cfg.pool_share}")
     pool = start_pool.load(cfg.start_pool) if cfg.start_pool else None
@@ -608,6 +643,7 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
                             "stillness_norm": cfg.stillness_norm,
                             "stillness_detach": cfg.stillness_detach,
                             "kick_speed": cfg.kick_speed,
+                            "passing": [cfg.passing, cfg.passing_width],
                             "start_pool": [cfg.start_pool, cfg.pool_share],
                             "goal_error": [cfg.goal_error, cfg.side_margin],
                             "distance_norm": cfg.distance_norm,
@@ -621,6 +657,7 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
                             "episode_steps": [cfg.min_steps, cfg.max_steps],
                             "high_goal_share": scenario.high_goal_share,
                             "crossed_share": scenario.crossed_share,
+                            "head_on_share": scenario.head_on_share,
                             "backprop_steps": cfg.backprop_steps,
                             "seed": cfg.seed,
                             "symmetrised_in_training": cfg.symmetrise,

@@ -82,10 +82,16 @@ def test_two_objects_success_by_start_order():
     positions = torch.zeros(3, 2, 2, 3, dtype=torch.float64)  # B=3, T+1=2, K=2
     positions[:, 0, 0, 0] = torch.tensor([30.0, 70.0, 80.0])  # episodes 1 and 2 start crossed
     positions[:, 0, 1, 0] = torch.tensor([70.0, 30.0, 20.0])
+    positions[:, 0, 1, 1] = torch.tensor([0.0, 30.0, 5.0])  # episode 1 starts 30 apart in y, episode 2 head-on
     positions[:, -1, 0, 0] = torch.tensor([5.0, 5.0, 50.0])  # episode 2's sphere 1 ends short
     positions[:, -1, 1, 0] = 95.0
     split = metrics.on_their_sides_by_start_order(positions)
-    assert split == {"crossed": {"episodes": 2, "share": 0.5}, "apart": {"episodes": 1, "share": 1.0}}
+    assert split == {
+        "crossed": {"episodes": 2, "share": 0.5},
+        "apart": {"episodes": 1, "share": 1.0},
+        "crossed_head_on": {"episodes": 1, "share": 0.0},
+        "crossed_offset": {"episodes": 1, "share": 1.0},
+    }
     only_apart = metrics.on_their_sides_by_start_order(positions[:1])
     assert only_apart["crossed"] == {"episodes": 0, "share": None}
 

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 import sim
-from models.tasks import GOAL_HIGH, GOAL_LOW, TASKS, get_task, random_pushes, sample_episodes
+from models.tasks import GOAL_HIGH, GOAL_LOW, HEAD_ON_GAP, TASKS, get_task, random_pushes, sample_episodes
 
 
 def draw(name, batch=400, seed=0, train=False):
@@ -70,6 +70,28 @@ def test_crossed_share_orders_that_share_of_two_sphere_starts_crossed():
         sample_episodes(dataclasses.replace(TASKS["move"].train, crossed_share=0.5), 4, torch.Generator())
     with pytest.raises(ValueError, match="crossed_share needs two spheres"):
         sample_episodes(dataclasses.replace(scenario, crossed_share=2.0), 4, torch.Generator())
+
+
+def test_head_on_share_brings_that_share_of_two_sphere_starts_level_in_y():
+    scenario = dataclasses.replace(TASKS["two_objects"].train, crossed_share=0.75)
+    drawn = sample_episodes(scenario, 2000, torch.Generator().manual_seed(0))
+
+    def level(e):
+        return ((e.positions[:, 0, 1] - e.positions[:, 1, 1]).abs() < HEAD_ON_GAP).double().mean().item()
+
+    e = sample_episodes(dataclasses.replace(scenario, head_on_share=0.5), 2000, torch.Generator().manual_seed(0))
+    moved = (e.positions != drawn.positions).any(dim=-1)  # [B, K]
+    # of the half chosen, those a few units apart in x would overlap once level, and keep their draw
+    assert 0.3 < moved[:, 1].double().mean().item() < 0.5
+    assert level(e.select(moved[:, 1])) == 1.0
+    assert level(e) > level(drawn) + 0.15
+    assert not moved[:, 0].any()  # only sphere 2 moves, only in y, and the order (crossed) is kept
+    assert torch.equal(e.positions[..., [0, 2]], drawn.positions[..., [0, 2]])
+    assert ((e.positions[:, 0] - e.positions[:, 1]).norm(dim=-1) >= 21.0).all()
+    assert (e.positions[..., 1] >= 10.0).all() and (e.positions[..., 1] <= 90.0).all()
+    assert torch.equal(e.goals, drawn.goals) and torch.equal(e.velocities, drawn.velocities)
+    with pytest.raises(ValueError, match="head_on_share needs two spheres"):
+        sample_episodes(dataclasses.replace(TASKS["move"].train, head_on_share=0.5), 4, torch.Generator())
 
 
 def test_two_objects_fixed_goals_and_no_overlap():

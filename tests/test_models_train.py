@@ -530,3 +530,27 @@ def test_resume_rejects_a_checkpoint_from_another_simulator_calibration(tmp_path
     torch.save(data, tmp_path / "checkpoint.pt")
     with pytest.raises(ValueError, match="another simulator calibration.*max_emitter_speed"):
         train.main("move", train.TrainConfig(iterations=2, run_dir=str(tmp_path), resume=True, **TINY))
+
+
+def test_passing_asks_a_crossed_pair_to_step_aside_not_back():
+    goals = torch.tensor([[[-10.0, 50.0, 20.0], [110.0, 50.0, 20.0]]], dtype=torch.float64)
+    cfg = train.TrainConfig(passing=1.0, passing_width=25.0)
+
+    def term(sphere_1, sphere_2):
+        positions = torch.tensor([[sphere_1, sphere_2]], dtype=torch.float64, requires_grad=True)
+        value = train.passing_term(positions, goals, 10.0, cfg)
+        return value.item(), torch.autograd.grad(value.sum(), positions)[0][0]
+
+    # head-on: sphere 1 (bound left) stands right of sphere 2, 5 units apart in y
+    value, grad = term([70.0, 52.0, 10.0], [30.0, 47.0, 10.0])
+    assert value == pytest.approx(20.0**2)
+    assert torch.equal(grad[:, 0], torch.zeros(2, dtype=torch.float64))  # nothing along x
+    assert -grad[0, 1] > 0 > -grad[1, 1]  # descending it parts them in y, each on its own side
+    assert term([70.0, 80.0, 10.0], [30.0, 47.0, 10.0])[0] == 0.0  # far enough apart across x: nothing
+    assert term([30.0, 52.0, 10.0], [70.0, 47.0, 10.0])[0] == 0.0  # not crossed: nothing
+    assert term([40.0, 52.0, 10.0], [50.0, 47.0, 10.0])[0] == pytest.approx(0.5 * 20.0**2)  # half a diameter past
+    assert _shaped_loss("two_objects", passing=1.0, passing_width=1000.0) > _shaped_loss("two_objects")
+    with pytest.raises(ValueError, match="passing needs two or more spheres"):
+        train.main("move", train.TrainConfig(passing=1.0, **TINY))
+    with pytest.raises(ValueError, match="passing_width > 0"):
+        train.main("two_objects", train.TrainConfig(passing_width=0.0, **TINY))
