@@ -41,6 +41,10 @@ mostly where the spheres start crossed and head-on, a few units apart in y, and 
 straight at the other, so nothing in the loss asks for the detour that lets them pass. A pair counts while the
 sphere bound left (the lower goal x) stands right of the other, fading out over a diameter once it has passed;
 that weight passes no gradient, so the term asks the pair to step aside, not to back away from each other.
+`--ceiling C --ceiling-height H` adds (C / N) * sum_k max(z_k - H, 0)^2 per sphere (not in the paper; 0 by
+default): in most of two_objects' failures a sphere is lifted above the goal box, to z 60-75, and held there by
+the flow built under it while the policy keeps feeding that flow; the goal error's pull on z, 2 (z - g_z), is
+outweighed by its pull across the table until the sphere is already high.
 `--kick-speed S` pushes every sphere at the start of the backpropagated window, in a random direction at a
 speed uniform in [0, S] units per time (not in the paper; 0 by default): the keep policy fails by drifting off a
 goal it has held for hundreds of steps (README, Results), but its windows mostly start with a sphere already
@@ -127,6 +131,8 @@ class TrainConfig:
     passing: float = 0.0  # weight P of (1/N) sum_k max(passing_width - s_k, 0)^2, s_k: separation in y, z of a
     # pair of spheres not yet past each other in x (passing_term)
     passing_width: float = 25.0  # the separation across x, units, that a crossing pair is asked for (2 radii + 5)
+    ceiling: float = 0.0  # weight C of (1/N) sum_k max(z_k - ceiling_height, 0)^2 per sphere
+    ceiling_height: float = 50.0  # height, units, above which the ceiling term counts (the goals' highest: 50)
     goal_error: Literal["distance", "side"] = "distance"  # |x - g|^2 (paper), or two objects' shortfall of its side
     distance_norm: Literal["squared", "absolute"] = "squared"  # the goal error squared (paper), or its norm
     side_margin: float = 5.0  # goal_error "side": a sphere counts as delivered this far past its side line, units
@@ -252,6 +258,7 @@ def _episode_loss(
     excursion = torch.zeros_like(path)  # sum_k max(|x_k - g| - r, 0)^2, [B]
     motion = torch.zeros_like(path)  # sum_k max(1 - |x_k - g| / R, 0) |v_k|^2 or |v_k| (cfg.stillness_norm), [B]
     crowding = torch.zeros_like(path)  # sum_k passing_term, [B]
+    height = torch.zeros_like(path)  # sum_k max(z_k - ceiling_height, 0)^2, [B]
     changes = 0  # terms in those sums: one fewer than the window's steps without a warm-up
     for _ in range(window):
         outputs, h = policy(state.positions, state.velocities, goals, h)  # [B, G, G]
@@ -264,6 +271,8 @@ def _episode_loss(
             excursion = excursion + (beyond**2).sum(dim=1)
         if cfg.stillness > 0:
             motion = motion + stillness_term(state.positions, state.velocities, goals, cfg)
+        if cfg.ceiling > 0:
+            height = height + (torch.relu(state.positions[..., 2] - cfg.ceiling_height) ** 2).sum(dim=1)
         if cfg.passing > 0:
             crowding = crowding + passing_term(state.positions, goals, world.cfg.sphere_radius, cfg)
         energy = energy + (outputs**2 if cfg.energy_norm == "squared" else outputs).sum(dim=(1, 2))
@@ -275,7 +284,7 @@ def _episode_loss(
             changes += 1
         previous = outputs
     final = goal_error_term(state.positions, goals, cfg).sum(dim=1)  # [B]
-    shaping = cfg.excursion * excursion + cfg.stillness * motion + cfg.passing * crowding
+    shaping = cfg.excursion * excursion + cfg.stillness * motion + cfg.passing * crowding + cfg.ceiling * height
     loss = (final + (cfg.path_weight * path + shaping) / window + beta * energy + cfg.smoothness * change).mean()
     return loss, (state.positions - goals).detach().norm(dim=-1), volume / window, change_mean / max(changes, 1)
 
@@ -463,6 +472,8 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
         raise ValueError(f"excursion and excursion_radius must be >= 0, got {cfg.excursion}, {cfg.excursion_radius}")
     if not (cfg.stillness >= 0 and cfg.stillness_radius > 0):
         raise ValueError(f"need stillness >= 0 and stillness_radius > 0, got {cfg.stillness}, {cfg.stillness_radius}")
+    if not cfg.ceiling >= 0:
+        raise ValueError(f"ceiling must be >= 0, got {cfg.ceiling}")
     if not (cfg.passing >= 0 and cfg.passing_width > 0):
         raise ValueError(f"need passing >= 0 and passing_width > 0, got {cfg.passing}, {cfg.passing_width}")
     for scale in ("error_maps_lr_scale", "output_traces_lr_scale"):
@@ -644,6 +655,7 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
                             "stillness_detach": cfg.stillness_detach,
                             "kick_speed": cfg.kick_speed,
                             "passing": [cfg.passing, cfg.passing_width],
+                            "ceiling": [cfg.ceiling, cfg.ceiling_height],
                             "start_pool": [cfg.start_pool, cfg.pool_share],
                             "goal_error": [cfg.goal_error, cfg.side_margin],
                             "distance_norm": cfg.distance_norm,

@@ -554,3 +554,16 @@ def test_passing_asks_a_crossed_pair_to_step_aside_not_back():
         train.main("move", train.TrainConfig(passing=1.0, **TINY))
     with pytest.raises(ValueError, match="passing_width > 0"):
         train.main("two_objects", train.TrainConfig(passing_width=0.0, **TINY))
+
+
+def test_ceiling_penalises_only_height_above_it():
+    def loss(ceiling, height=50.0):  # keep starts at its goal, at most 50 high, and the spheres fall at first
+        return _shaped_loss("keep", ceiling=ceiling, ceiling_height=height)
+
+    plain = loss(0.0)
+    assert loss(1.0) == plain  # nothing above 50
+    once, twice = loss(1.0, height=10.0), loss(2.0, height=10.0)
+    assert once > plain
+    assert twice - plain == pytest.approx(2 * (once - plain), rel=1e-4)
+    with pytest.raises(ValueError, match="ceiling must be >= 0"):
+        train.main("move", train.TrainConfig(ceiling=-1.0, **TINY))
