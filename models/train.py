@@ -41,10 +41,12 @@ mostly where the spheres start crossed and head-on, a few units apart in y, and 
 straight at the other, so nothing in the loss asks for the detour that lets them pass. A pair counts while the
 sphere bound left (the lower goal x) stands right of the other, fading out over a diameter once it has passed;
 that weight passes no gradient, so the term asks the pair to step aside, not to back away from each other.
+`--head-on-share S` moves sphere 2 of a share S of the training starts level with sphere 1 in y (models.tasks),
+for more of those crossings.
 `--ceiling C --ceiling-height H` adds (C / N) * sum_k max(z_k - H, 0)^2 per sphere (not in the paper; 0 by
-default): in most of two_objects' failures a sphere is lifted above the goal box, to z 60-75, and held there by
-the flow built under it while the policy keeps feeding that flow; the goal error's pull on z, 2 (z - g_z), is
-outweighed by its pull across the table until the sphere is already high.
+default): in most of two_objects' failures a sphere is lifted above the goal box and held up there by the flow
+built under it, and the goal error's pull on z, 2 (z - g_z), is outweighed by its pull across the table until
+the sphere is already high.
 `--kick-speed S` pushes every sphere at the start of the backpropagated window, in a random direction at a
 speed uniform in [0, S] units per time (not in the paper; 0 by default): the keep policy fails by drifting off a
 goal it has held for hundreds of steps (README, Results), but its windows mostly start with a sphere already
