@@ -37,10 +37,11 @@ R 10 and an arrived sphere's |v| of about 0.05 units per time the push is the st
 detached, the term asks only for a slower sphere.
 `--passing P` adds (P / N) * sum_k max(W - s_k, 0)^2 per pair of spheres not yet past each other, W =
 `--passing-width`, s_k their separation across x (in y and z; not in the paper; 0 by default): two_objects fails
-mostly where the spheres start crossed and head-on, a few units apart in y, and its distance terms pull each sphere
-straight at the other, so nothing in the loss asks for the detour that lets them pass. A pair counts while the
-sphere bound left (the lower goal x) stands right of the other, fading out over a diameter once it has passed;
-that weight passes no gradient, so the term asks the pair to step aside, not to back away from each other.
+mostly where the spheres start crossed and head-on, less than a diameter apart in y, and its distance terms pull
+each sphere straight at the other, so nothing in the loss asks for the detour that lets them pass. A pair counts
+while the sphere bound left (the lower goal x) stands right of the other, fading out over a diameter once it has
+passed; that weight passes no gradient, so the term asks the pair to step aside, not to back away from each
+other.
 `--head-on-share S` moves sphere 2 of a share S of the training starts level with sphere 1 in y (models.tasks),
 for more of those crossings.
 `--ceiling C --ceiling-height H` adds (C / N) * sum_k max(z_k - H, 0)^2 per sphere (not in the paper; 0 by
