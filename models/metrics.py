@@ -11,7 +11,7 @@ import math
 import torch
 
 from models.features import FeatureScales, nearest_sphere_distance
-from models.tasks import GOAL_HIGH, GOAL_LOW, HEAD_ON_GAP, starts_crossed
+from models.tasks import GOAL_HIGH, GOAL_LOW, starts_crossed, starts_head_on
 
 WITHIN = 5.0  # domain units: the paper's tolerance
 LEFT_SIDE, RIGHT_SIDE = 15.0, 85.0  # two objects: sphere 1 must end at x <= 15, sphere 2 at x >= 85
@@ -205,12 +205,12 @@ def two_objects_failures(
 def on_their_sides_by_start_order(positions: torch.Tensor) -> dict[str, dict]:
     """Two objects: both on their sides, split by the start order. "crossed": sphere 1 starts right of sphere 2
     (models.tasks.starts_crossed); "apart": it does not; the crossed split again into "crossed_head_on", less than
-    HEAD_ON_GAP apart in y at the start (one must step aside for the other to pass), and "crossed_offset". Each
+    HEAD_ON_GAP apart in y at the start (models.tasks.starts_head_on), and "crossed_offset". Each
     {"episodes": n, "share": ...} (share None if n = 0).
     """
     success = on_their_sides(positions)  # [B]
     crossed = starts_crossed(positions[:, 0])  # [B]
-    head_on = (positions[:, 0, 0, 1] - positions[:, 0, 1, 1]).abs() < HEAD_ON_GAP  # [B]
+    head_on = starts_head_on(positions[:, 0])  # [B]
     result = {}
     splits = (
         ("crossed", crossed),

@@ -181,6 +181,12 @@ def starts_crossed(positions: torch.Tensor) -> torch.Tensor:
     return positions[:, 0, 0] > positions[:, 1, 0]
 
 
+def starts_head_on(positions: torch.Tensor) -> torch.Tensor:
+    """[B] bool: two spheres at positions [B, 2, 3] stand less than HEAD_ON_GAP apart in y, so that if crossed
+    one must step aside or over for the other to pass."""
+    return (positions[:, 0, 1] - positions[:, 1, 1]).abs() < HEAD_ON_GAP
+
+
 def sample_episodes(
     scenario: Scenario, batch_size: int, generator: torch.Generator, sim_cfg: sim.SimConfig | None = None
 ) -> Episodes:

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 import sim
-from models.tasks import GOAL_HIGH, GOAL_LOW, HEAD_ON_GAP, TASKS, get_task, random_pushes, sample_episodes
+from models.tasks import GOAL_HIGH, GOAL_LOW, TASKS, get_task, random_pushes, sample_episodes, starts_head_on
 
 
 def draw(name, batch=400, seed=0, train=False):
@@ -77,7 +77,7 @@ def test_head_on_share_brings_that_share_of_two_sphere_starts_level_in_y():
     drawn = sample_episodes(scenario, 2000, torch.Generator().manual_seed(0))
 
     def level(e):
-        return ((e.positions[:, 0, 1] - e.positions[:, 1, 1]).abs() < HEAD_ON_GAP).double().mean().item()
+        return starts_head_on(e.positions).double().mean().item()
 
     e = sample_episodes(dataclasses.replace(scenario, head_on_share=0.5), 2000, torch.Generator().manual_seed(0))
     moved = (e.positions != drawn.positions).any(dim=-1)  # [B, K]
