@@ -9,6 +9,11 @@ the stem's; it starts at zero, so switching them on for a fine-tune starts from 
 With output_traces, the hidden state carries after its M_h channels one map per time constant tau: the
 policy's own outputs averaged exponentially over about tau steps, a record of the flow its emitters have built
 (which it cannot see), entering through another convolution that starts at zero.
+With error_averages, the hidden state carries after those, for every time constant tau, each sphere's error
+to its goal (x, y, z, domain units) averaged exponentially over about tau steps, held as maps of one value; it
+is seen on the sphere's footprint, like the error maps, through a third convolution that starts at zero. A
+policy that sees only the present error holds a hovering sphere with an offset (the held spheres sag) and
+answers a slow drift late; the averaged error is what a controller's integral term acts on.
 The controller sees only the spheres' state, never the fluid, so one trained at one grid resolution can drive a
 simulation at another.
 """
@@ -21,7 +26,14 @@ import math
 import torch
 from torch import nn
 
-from models.features import ERROR_MAPS_PER_SPHERE, MAPS_PER_SPHERE, FeatureScales, observation_maps, reach_gate
+from models.features import (
+    ERROR_MAPS_PER_SPHERE,
+    MAPS_PER_SPHERE,
+    FeatureScales,
+    footprint_mask,
+    observation_maps,
+    reach_gate,
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,6 +56,9 @@ class ControllerConfig:
     # time constants (control steps) of the exponential averages of the policy's own outputs that it sees as
     # well, carried in its hidden state; (): none
     output_traces: tuple[float, ...] = ()
+    # time constants (control steps) of the exponential averages of each sphere's error to its goal that it
+    # sees as well, carried in its hidden state; (): none
+    error_averages: tuple[float, ...] = ()
     scales: FeatureScales = dataclasses.field(default_factory=FeatureScales)  # observation geometry/scales
 
     def __post_init__(self) -> None:
@@ -57,6 +72,7 @@ class ControllerConfig:
             (self.emitter_reach >= 0.0, "emitter_reach must be >= 0 (0: no gate)"),
             (self.emitter_reach_ramp > 0.0, "emitter_reach_ramp must be > 0"),
             (all(tau >= 1.0 for tau in self.output_traces), "every output trace's time constant must be >= 1 step"),
+            (all(tau >= 1.0 for tau in self.error_averages), "every error average's time constant must be >= 1 step"),
             (
                 self.norm_groups >= 1 and self.feature_channels % self.norm_groups == 0,
                 "feature_channels must be a multiple of norm_groups",
@@ -73,13 +89,20 @@ class ControllerConfig:
     def from_dict(cls, data: dict) -> ControllerConfig:
         data = dict(data)
         scales = FeatureScales(**data.pop("scales", {}))
-        traces = tuple(float(tau) for tau in data.pop("output_traces", ()))  # JSON stores the tuple as a list
-        return cls(**data, output_traces=traces, scales=scales)
+        # JSON stores the tuples as lists
+        traces = tuple(float(tau) for tau in data.pop("output_traces", ()))
+        averages = tuple(float(tau) for tau in data.pop("error_averages", ()))
+        return cls(**data, output_traces=traces, error_averages=averages, scales=scales)
+
+    @property
+    def average_channels(self) -> int:
+        """Hidden-state channels of the error averages: 3 (x, y, z) per sphere and time constant."""
+        return 3 * self.num_spheres * len(self.error_averages)
 
     @property
     def state_channels(self) -> int:
-        """Channels of the hidden state as the policy passes it on: M_h, then one per output trace."""
-        return self.hidden_channels + len(self.output_traces)
+        """Channels of the hidden state as the policy passes it on: M_h, one per output trace, the error averages."""
+        return self.hidden_channels + len(self.output_traces) + self.average_channels
 
 
 class ConvBlock(nn.Module):
@@ -118,6 +141,11 @@ class RecurrentConvController(nn.Module):
             nn.init.zeros_(self.trace_stem.weight)
             nn.init.zeros_(self.trace_stem.bias)
             self.register_buffer("trace_rates", 1.0 / torch.tensor(c.output_traces), persistent=False)
+        if c.error_averages:
+            self.average_stem = nn.Conv2d(c.average_channels, c.feature_channels, 3, padding=1)
+            nn.init.zeros_(self.average_stem.weight)
+            nn.init.zeros_(self.average_stem.bias)
+            self.register_buffer("average_rates", 1.0 / torch.tensor(c.error_averages), persistent=False)
         self.blocks = nn.ModuleList(ConvBlock(c.feature_channels, c.norm_groups) for _ in range(c.depth))
         self.out_norm = nn.GroupNorm(c.norm_groups, c.feature_channels)
         self.emitter_head = nn.Conv2d(c.feature_channels, 1, kernel_size=1)
@@ -125,13 +153,13 @@ class RecurrentConvController(nn.Module):
         self.hidden_dropout = nn.Dropout(c.dropout)
 
     def take_over(self, source: RecurrentConvController) -> None:
-        """Take over the weights of a policy with fewer residual blocks, or without the error maps or output
-        traces, and otherwise the same weight shapes.
+        """Take over the weights of a policy with fewer residual blocks, or without the error maps, output traces
+        or error averages, and otherwise the same weight shapes.
 
         The blocks beyond the source's come after them with their convolutions zeroed, so each is the identity,
-        and the error maps' and the traces' convolutions start at zero: this policy gives the source's outputs
-        until training moves them, so a deeper policy (each block sees one tile further), or one that sees more,
-        can be fine-tuned from a trained one instead of trained from scratch.
+        and the error maps', the traces' and the averages' convolutions start at zero: this policy gives the
+        source's outputs until training moves them, so a deeper policy (each block sees one tile further), or one
+        that sees more, can be fine-tuned from a trained one instead of trained from scratch.
         """
         if source.config.depth > self.config.depth:
             raise ValueError(f"source has {source.config.depth} blocks, more than this policy's {self.config.depth}")
@@ -141,6 +169,10 @@ class RecurrentConvController(nn.Module):
             raise ValueError(
                 f"source sees output traces {source.config.output_traces}, this policy {self.config.output_traces}"
             )
+        if source.config.error_averages and source.config.error_averages != self.config.error_averages:
+            raise ValueError(
+                f"source sees error averages {source.config.error_averages}, this policy {self.config.error_averages}"
+            )
         for block in self.blocks[source.config.depth :]:
             nn.init.zeros_(block.conv.weight)
             nn.init.zeros_(block.conv.bias)
@@ -149,7 +181,8 @@ class RecurrentConvController(nn.Module):
         self.load_state_dict(own)
 
     def initial_hidden(self, batch_size: int, device=None, dtype=None) -> torch.Tensor:
-        """h_0: [batch_size, M_h + traces, G, G], every element 1/sqrt(M_h), the traces' 0 (nothing emitted)."""
+        """h_0: [batch_size, state_channels, G, G], every element 1/sqrt(M_h), the traces' 0 (nothing emitted),
+        the error averages' 0 (no error seen)."""
         param = self.stem.weight
         c = self.config
         g = c.scales.grid
@@ -159,12 +192,12 @@ class RecurrentConvController(nn.Module):
             device=device or param.device,
             dtype=dtype or param.dtype,
         )
-        return torch.cat([h, h.new_zeros(batch_size, len(c.output_traces), g, g)], dim=1)
+        return torch.cat([h, h.new_zeros(batch_size, c.state_channels - c.hidden_channels, g, g)], dim=1)
 
     def forward(
         self, positions: torch.Tensor, velocities: torch.Tensor, goals: torch.Tensor, h: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """positions, velocities, goals: [B, K, 3]; h: [B, M_h + traces, G, G] (initial_hidden).
+        """positions, velocities, goals: [B, K, 3]; h: [B, state_channels, G, G] (initial_hidden).
 
         Returns outputs [B, G, G] in [0, 1] (emitter (i, j), i along x) and the next hidden state.
         """
@@ -186,13 +219,16 @@ class RecurrentConvController(nn.Module):
         )  # [B, 7K (+ 5K), G, G]
         seen = MAPS_PER_SPHERE * c.num_spheres
         maps, errors = maps[:, :seen], maps[:, seen:]  # [B, 7K, G, G], [B, 5K or 0, G, G]
-        h, traces = h[:, : c.hidden_channels], h[:, c.hidden_channels :]  # [B, M_h, G, G], [B, traces, G, G]
+        h, traces, averages = h.split([c.hidden_channels, len(c.output_traces), c.average_channels], dim=1)
         x = torch.cat([maps, self.hidden_dropout(h)], dim=1)  # [B, 7K + M_h, G, G]
         x = self.stem(self.input_norm(x))  # [B, M_theta, G, G]
         if c.error_maps:
             x = x + self.error_stem(errors)
         if c.output_traces:
             x = x + self.trace_stem(traces)
+        if c.error_averages:
+            averages = self._averaged_errors(averages, positions, goals)  # [B, 3Kn, G, G]
+            x = x + self.average_stem(self._averages_on_footprints(averages, positions))
         for block in self.blocks:
             x = block(x)
         x = torch.relu(self.out_norm(x))
@@ -202,8 +238,27 @@ class RecurrentConvController(nn.Module):
             outputs = outputs * reach_gate(positions, c.scales, c.emitter_reach, c.emitter_reach_ramp)
         # Scaled residual update towards a bounded target: |h| stays <= 1 however long the episode runs.
         h = h + c.residual_scale * (torch.tanh(self.hidden_head(x)) - h)  # [B, M_h, G, G]
-        if not c.output_traces:
-            return outputs, h
-        rates = self.trace_rates.to(traces.dtype)[:, None, None]  # [traces, 1, 1]
-        traces = traces + rates * (outputs.unsqueeze(1) - traces)  # [B, traces, G, G]
-        return outputs, torch.cat([h, traces], dim=1)
+        if c.output_traces:
+            rates = self.trace_rates.to(traces.dtype)[:, None, None]  # [traces, 1, 1]
+            traces = traces + rates * (outputs.unsqueeze(1) - traces)  # [B, traces, G, G]
+        return outputs, torch.cat([h, traces, averages], dim=1)
+
+    def _averaged_errors(self, averages: torch.Tensor, positions: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
+        """The error averages [B, 3Kn, G, G] (channel (tau, sphere, axis), each map one value) moved towards the
+        present error goal - position (domain units), each at the rate 1 / tau; the present error counts at once."""
+        param = self.stem.weight
+        error = (goals - positions).to(param.device, param.dtype).flatten(1)  # [B, 3K]
+        rates = self.average_rates.to(param.dtype)  # [n]
+        b, g = averages.shape[0], averages.shape[-1]
+        now = averages[..., 0, 0].view(b, len(rates), -1)  # [B, n, 3K]
+        now = now + rates[:, None] * (error[:, None] - now)
+        return now.reshape(b, -1, 1, 1).expand(b, now[0].numel(), g, g)
+
+    def _averages_on_footprints(self, averages: torch.Tensor, positions: torch.Tensor) -> torch.Tensor:
+        """What the policy sees of the averages [B, 3Kn, G, G]: each sphere's, squashed by tanh at
+        scales.error_average_scale, on that sphere's footprint mask."""
+        c = self.config
+        b, g = averages.shape[0], averages.shape[-1]
+        mask = footprint_mask(positions[..., :2].to(averages), c.scales)  # [B, K, G, G]
+        squashed = torch.tanh(averages / c.scales.error_average_scale).view(b, -1, c.num_spheres, 3, g, g)
+        return (squashed * mask[:, None, :, None]).view(b, -1, g, g)

@@ -40,6 +40,9 @@ class FeatureScales:
     velocity_horizon: float = 5.0  # time (10 steps) the mask is displaced by the velocity in map 2
     error_scale: float = 5.0  # goal offsets in the error maps are divided by this (domain units)
     error_speed_scale: float = 0.2  # horizontal speeds in the error maps are divided by this (units / time)
+    # the controller's error averages (ControllerConfig.error_averages) are divided by this (domain units): a held
+    # sphere's lasting offset is a unit or less
+    error_average_scale: float = 2.0
 
     @property
     def tile(self) -> float:

@@ -81,7 +81,7 @@ class SymmetrisedPolicy(nn.Module):
     """policy(positions, velocities, goals, h) -> (outputs, h), averaged over `symmetries`.
 
     Same call as the wrapped controller; its hidden state stacks one per symmetry: [S * B, C, G, G], C the
-    controller's state channels (M_h, plus its output traces).
+    controller's state channels (M_h, its output traces and error averages).
     """
 
     def __init__(self, policy: nn.Module, symmetries: list[Symmetry]):

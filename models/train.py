@@ -121,6 +121,7 @@ class TrainConfig:
     # starts at zero, while the rest need only small changes
     error_maps_lr_scale: float = 1.0
     output_traces_lr_scale: float = 1.0  # the same for the output traces' convolution
+    error_averages_lr_scale: float = 1.0  # the same for the error averages' convolution
     grad_clip: float = 1.0  # max global gradient norm
     beta: float | None = None  # energy weight; None: the task's (0.001, energy 0.02)
     energy_norm: Literal["squared", "absolute"] = "squared"  # beta * sum_k |u_k|^2 (paper), or sum_k |u_k|_1
@@ -241,7 +242,7 @@ def _episode_loss(
             wind=episodes.wind.to(device, dtype),
         )
     module = policy.module if hasattr(policy, "module") else policy
-    h = module.initial_hidden(cfg.batch_size)  # [B, M_h + traces, G, G]
+    h = module.initial_hidden(cfg.batch_size)  # [B, state_channels, G, G]
     previous = None  # the last step's outputs [B, G, G], for the smoothness term
 
     with torch.no_grad():  # warm-up: no graph kept
@@ -400,7 +401,14 @@ def _training_log(run_dir: pathlib.Path, start_iteration: int):
 
 # Feature scales a fine-tune may change from its --init-from policy: the maps keep their meaning and shape,
 # only their size changes (a larger velocity_horizon amplifies the velocity maps, say).
-OBSERVATION_GAINS = ("length_scale", "speed_scale", "velocity_horizon", "error_scale", "error_speed_scale")
+OBSERVATION_GAINS = (
+    "length_scale",
+    "speed_scale",
+    "velocity_horizon",
+    "error_scale",
+    "error_speed_scale",
+    "error_average_scale",
+)
 # Controller fields no weight depends on, which a fine-tune may change as well.
 WEIGHTLESS_FIELDS = ("dropout", "emitter_reach", "emitter_reach_ramp")
 
@@ -479,7 +487,7 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
         raise ValueError(f"ceiling must be >= 0, got {cfg.ceiling}")
     if not (cfg.passing >= 0 and cfg.passing_width > 0):
         raise ValueError(f"need passing >= 0 and passing_width > 0, got {cfg.passing}, {cfg.passing_width}")
-    for scale in ("error_maps_lr_scale", "output_traces_lr_scale"):
+    for scale in ("error_maps_lr_scale", "output_traces_lr_scale", "error_averages_lr_scale"):
         if not getattr(cfg, scale) > 0:
             raise ValueError(f"{scale} must be > 0, got {getattr(cfg, scale)}")
     if not cfg.kick_speed >= 0:
@@ -538,19 +546,24 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
             depth=max(source.config.depth, cfg.controller.depth),
             error_maps=source.config.error_maps or cfg.controller.error_maps,
             output_traces=source.config.output_traces or cfg.controller.output_traces,
+            error_averages=source.config.error_averages or cfg.controller.error_averages,
         )
         if _with_changeable_fields(grown, cfg.controller) != cfg.controller:
             changeable = ", ".join(OBSERVATION_GAINS + WEIGHTLESS_FIELDS)
             raise ValueError(
                 f"--init-from {init_from}: its controller config {source.config} differs from "
-                f"this run's {cfg.controller} (only {changeable} may differ, depth may grow and the error maps "
-                "and output traces may be switched on)"
+                f"this run's {cfg.controller} (only {changeable} may differ, depth may grow and the error maps, "
+                "output traces and error averages may be switched on)"
             )
         policy.take_over(source)
     policy.to(device).train()
     # One parameter group for the rest of the network, first (as checkpoints expect), and one for each layer
     # that learns at a scale of its own.
-    scaled_layers = {"error_stem": cfg.error_maps_lr_scale, "trace_stem": cfg.output_traces_lr_scale}
+    scaled_layers = {
+        "error_stem": cfg.error_maps_lr_scale,
+        "trace_stem": cfg.output_traces_lr_scale,
+        "average_stem": cfg.error_averages_lr_scale,
+    }
     by_layer: dict[str, list] = {"": []}
     for name, parameter in policy.named_parameters():
         layer = name.split(".")[0]
@@ -667,6 +680,7 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
                             "lr_final": cfg.lr_final,
                             "error_maps_lr_scale": cfg.error_maps_lr_scale,
                             "output_traces_lr_scale": cfg.output_traces_lr_scale,
+                            "error_averages_lr_scale": cfg.error_averages_lr_scale,
                             "init_from": init_from,
                             "alongside": cfg.alongside,
                             "episode_steps": [cfg.min_steps, cfg.max_steps],

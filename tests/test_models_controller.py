@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from models import ControllerConfig, RecurrentConvController
-from models.features import reach_gate
+from models.features import footprint_mask, reach_gate
 
 
 def make(spheres=1, **kw):
@@ -115,6 +115,55 @@ def test_output_traces_are_exponential_averages_of_the_outputs_carried_after_the
         torch.testing.assert_close(seeing_h[:, :16], blind_h)
     torch.nn.init.normal_(seeing.trace_stem.weight, std=0.1)
     assert not torch.allclose(seeing(x, v, g, seeing_h)[0], blind(x, v, g, blind_h)[0])
+
+
+def test_error_averages_follow_each_spheres_goal_error_after_the_traces():
+    policy = make(2, output_traces=(2.0,), error_averages=(1.0, 4.0)).eval()
+    assert policy.config.state_channels == 16 + 1 + 2 * 6
+    h = policy.initial_hidden(3)
+    assert (h[:, 17:] == 0).all()  # no error seen yet
+    x, v, g = inputs(3, 2)
+    error = (g - x).flatten(1)  # [B, 6]: (sphere, axis)
+    expected = torch.zeros(3, 6)
+    for _ in range(3):
+        _, h = policy(x, v, g, h)
+        expected = expected + 0.25 * (error - expected)
+        averages = h[:, 17:].view(3, 2, 6, 8, 8)  # (tau, sphere and axis) maps of one value each
+        assert (averages == averages[..., :1, :1]).all()
+        torch.testing.assert_close(averages[:, 0, :, 0, 0], error)  # a time constant of one step: the present
+        torch.testing.assert_close(averages[:, 1, :, 0, 0], expected)
+
+
+def test_error_averages_start_unseen_and_are_seen_on_the_footprint_only():
+    blind = make().eval()
+    averaging = make(error_averages=(10.0,)).eval()
+    averaging.take_over(blind)
+    x, v, g = inputs(2, 1)
+    blind_h, averaging_h = blind.initial_hidden(2), averaging.initial_hidden(2)
+    for _ in range(3):
+        (u_blind, blind_h), (u_averaging, averaging_h) = blind(x, v, g, blind_h), averaging(x, v, g, averaging_h)
+        torch.testing.assert_close(u_averaging, u_blind)
+        torch.testing.assert_close(averaging_h[:, :16], blind_h)
+    torch.nn.init.normal_(averaging.average_stem.weight, std=0.1)
+    assert not torch.allclose(averaging(x, v, g, averaging_h)[0], blind(x, v, g, blind_h)[0])
+
+    seen = averaging._averages_on_footprints(averaging_h[:, 16:], x)  # [B, 3, G, G]
+    mask = footprint_mask(x[..., :2], averaging.config.scales)  # [B, 1, G, G]
+    assert ((seen != 0) == (mask != 0)).all()  # nowhere off the sphere's footprint
+    squashed = torch.tanh(averaging_h[:, 16:, 0, 0] / averaging.config.scales.error_average_scale)  # [B, 3]
+    torch.testing.assert_close(seen, squashed[..., None, None] * mask)
+
+
+def test_error_averages_in_the_config():
+    config = ControllerConfig(num_spheres=2, error_averages=(50.0, 200.0))
+    assert ControllerConfig.from_dict(config.to_dict()) == config  # JSON's list back to a tuple
+    assert config.state_channels == config.hidden_channels + 2 * 2 * 3
+    with pytest.raises(ValueError, match="error average's time constant must be >= 1 step"):
+        ControllerConfig(error_averages=(0.5,))
+    with pytest.raises(ValueError, match="sees error averages"):
+        make().take_over(make(error_averages=(25.0,)))
+    with pytest.raises(ValueError, match=r"hidden state must be \[1, 19, 8, 8\]"):
+        make(error_averages=(25.0,))(*inputs(1, 1), make().initial_hidden(1))
 
 
 def test_output_traces_in_the_config():

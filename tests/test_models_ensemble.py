@@ -32,17 +32,21 @@ def _steps(policy, steps=3, batch=2):
 
 def test_outputs_are_the_mean_of_the_members_each_with_its_own_memory():
     # A plain controller, one averaged over 8 symmetries (8 hidden rows per episode), one with error maps and a
-    # smaller hidden state, and one that carries output traces in its hidden state.
+    # smaller hidden state, one that carries output traces in its hidden state, and one its error averages,
+    # averaged over the symmetries as well.
     members = [
         _controller(0),
         SymmetrisedPolicy(_controller(1), task_symmetries(1)),
         _controller(2, error_maps=True, hidden_channels=8),
         _controller(3, output_traces=(4.0,)),
+        SymmetrisedPolicy(_controller(4, error_averages=(4.0,)), task_symmetries(1)),
     ]
     torch.nn.init.normal_(members[2].error_stem.weight, std=0.1)
     torch.nn.init.normal_(members[3].trace_stem.weight, std=0.1)
+    torch.nn.init.normal_(members[4].policy.average_stem.weight, std=0.1)
     pair = EnsemblePolicy(members)
-    assert pair.initial_hidden(2).shape == (2, 16 + 8 * 16 + 8 + 17, 8, 8)  # per episode, every member's state
+    # per episode, every member's state
+    assert pair.initial_hidden(2).shape == (2, 16 + 8 * 16 + 8 + 17 + 8 * 19, 8, 8)
     expected = torch.stack([_steps(m) for m in members]).mean(dim=0)
     torch.testing.assert_close(_steps(pair), expected)
     assert not torch.allclose(_steps(members[0]), expected)
