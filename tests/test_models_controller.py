@@ -103,17 +103,23 @@ def test_output_traces_are_exponential_averages_of_the_outputs_carried_after_the
         torch.testing.assert_close(h[:, 16:], expected)
     torch.testing.assert_close(h[:, 16], outputs)  # a time constant of one step: the last outputs
 
-    # Their convolution starts at zero: the policy steps as the same weights without traces do, until it learns.
+
+@pytest.mark.parametrize(
+    "memory, layer", [({"output_traces": (10.0,)}, "trace_stem"), ({"error_averages": (10.0,)}, "average_stem")]
+)
+def test_a_memory_taken_on_starts_unseen(memory, layer):
+    # Its convolution starts at zero: the policy steps as the same weights without it do, until it learns.
     blind = make().eval()
     blind_h = blind.initial_hidden(2)
-    seeing = make(output_traces=(10.0,)).eval()
+    seeing = make(**memory).eval()
     seeing.take_over(blind)
     seeing_h = seeing.initial_hidden(2)
+    x, v, g = inputs(2, 1)
     for _ in range(3):
         (u_blind, blind_h), (u_seeing, seeing_h) = blind(x, v, g, blind_h), seeing(x, v, g, seeing_h)
         torch.testing.assert_close(u_seeing, u_blind)
         torch.testing.assert_close(seeing_h[:, :16], blind_h)
-    torch.nn.init.normal_(seeing.trace_stem.weight, std=0.1)
+    torch.nn.init.normal_(getattr(seeing, layer).weight, std=0.1)
     assert not torch.allclose(seeing(x, v, g, seeing_h)[0], blind(x, v, g, blind_h)[0])
 
 
@@ -134,19 +140,12 @@ def test_error_averages_follow_each_spheres_goal_error_after_the_traces():
         torch.testing.assert_close(averages[:, 1, :, 0, 0], expected)
 
 
-def test_error_averages_start_unseen_and_are_seen_on_the_footprint_only():
-    blind = make().eval()
+def test_error_averages_are_seen_on_the_footprint_only():
     averaging = make(error_averages=(10.0,)).eval()
-    averaging.take_over(blind)
     x, v, g = inputs(2, 1)
-    blind_h, averaging_h = blind.initial_hidden(2), averaging.initial_hidden(2)
+    averaging_h = averaging.initial_hidden(2)
     for _ in range(3):
-        (u_blind, blind_h), (u_averaging, averaging_h) = blind(x, v, g, blind_h), averaging(x, v, g, averaging_h)
-        torch.testing.assert_close(u_averaging, u_blind)
-        torch.testing.assert_close(averaging_h[:, :16], blind_h)
-    torch.nn.init.normal_(averaging.average_stem.weight, std=0.1)
-    assert not torch.allclose(averaging(x, v, g, averaging_h)[0], blind(x, v, g, blind_h)[0])
-
+        _, averaging_h = averaging(x, v, g, averaging_h)
     seen = averaging._averages_on_footprints(averaging_h[:, 16:], x)  # [B, 3, G, G]
     mask = footprint_mask(x[..., :2], averaging.config.scales)  # [B, 1, G, G]
     assert ((seen != 0) == (mask != 0)).all()  # nowhere off the sphere's footprint

@@ -442,28 +442,23 @@ def test_init_from_with_error_maps_keeps_the_outputs_and_learns_them_faster(tmp_
         train.main("keep", train.TrainConfig(run_dir=str(tmp_path / "x"), error_maps_lr_scale=0.0, **tiny))
 
 
-def test_init_from_with_output_traces_trains_their_convolution_at_its_own_scale(tmp_path):
+@pytest.mark.parametrize(
+    "field, lr_scale, layer",
+    [
+        ("output_traces", "output_traces_lr_scale", "trace_stem"),
+        ("error_averages", "error_averages_lr_scale", "average_stem"),
+    ],
+)
+def test_init_from_with_a_memory_trains_its_convolution_at_its_own_scale(tmp_path, field, lr_scale, layer):
     torch.manual_seed(8)
     pretrained.save_policy(RecurrentConvController(ControllerConfig()), tmp_path / "source")
-    remembering = ControllerConfig(output_traces=(20.0, 80.0))
+    remembering = ControllerConfig(**{field: (20.0, 80.0)})
     tiny = {**TINY, "init_from": str(tmp_path / "source"), "iterations": 1, "controller": remembering}
-    train.main("keep", train.TrainConfig(run_dir=str(tmp_path / "run"), lr=1e-4, output_traces_lr_scale=10.0, **tiny))
+    train.main("keep", train.TrainConfig(run_dir=str(tmp_path / "run"), lr=1e-4, **{lr_scale: 10.0}, **tiny))
     learnt = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)["policy"]
-    assert learnt["trace_stem.weight"].abs().max() == pytest.approx(1e-3, rel=0.01)  # from zero, 10x the lr
-    with pytest.raises(ValueError, match="output_traces_lr_scale must be > 0"):
-        train.main("keep", train.TrainConfig(run_dir=str(tmp_path / "x"), output_traces_lr_scale=0.0, **tiny))
-
-
-def test_init_from_with_error_averages_trains_their_convolution_at_its_own_scale(tmp_path):
-    torch.manual_seed(8)
-    pretrained.save_policy(RecurrentConvController(ControllerConfig()), tmp_path / "source")
-    averaging = ControllerConfig(error_averages=(20.0, 80.0))
-    tiny = {**TINY, "init_from": str(tmp_path / "source"), "iterations": 1, "controller": averaging}
-    train.main("keep", train.TrainConfig(run_dir=str(tmp_path / "run"), lr=1e-4, error_averages_lr_scale=10.0, **tiny))
-    learnt = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)["policy"]
-    assert learnt["average_stem.weight"].abs().max() == pytest.approx(1e-3, rel=0.01)  # from zero, 10x the lr
-    with pytest.raises(ValueError, match="error_averages_lr_scale must be > 0"):
-        train.main("keep", train.TrainConfig(run_dir=str(tmp_path / "x"), error_averages_lr_scale=0.0, **tiny))
+    assert learnt[f"{layer}.weight"].abs().max() == pytest.approx(1e-3, rel=0.01)  # from zero, 10x the lr
+    with pytest.raises(ValueError, match=f"{lr_scale} must be > 0"):
+        train.main("keep", train.TrainConfig(run_dir=str(tmp_path / "x"), **{lr_scale: 0.0}, **tiny))
 
 
 def test_take_over_refuses_a_source_that_sees_more_than_the_policy():
