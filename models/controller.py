@@ -26,14 +26,7 @@ import math
 import torch
 from torch import nn
 
-from models.features import (
-    ERROR_MAPS_PER_SPHERE,
-    MAPS_PER_SPHERE,
-    FeatureScales,
-    footprint_mask,
-    observation_maps,
-    reach_gate,
-)
+from models.features import ERROR_MAPS_PER_SPHERE, MAPS_PER_SPHERE, FeatureScales, observation_maps, reach_gate
 
 
 @dataclasses.dataclass(frozen=True)
@@ -228,7 +221,8 @@ class RecurrentConvController(nn.Module):
             x = x + self.trace_stem(traces)
         if c.error_averages:
             averages = self._averaged_errors(averages, positions, goals)  # [B, 3Kn, G, G]
-            x = x + self.average_stem(self._averages_on_footprints(averages, positions))
+            masks = maps[:, ::MAPS_PER_SPHERE]  # [B, K, G, G]: each sphere's maps begin with its footprint mask
+            x = x + self.average_stem(self._averages_on_footprints(averages, masks))
         for block in self.blocks:
             x = block(x)
         x = torch.relu(self.out_norm(x))
@@ -252,13 +246,12 @@ class RecurrentConvController(nn.Module):
         b, g = averages.shape[0], averages.shape[-1]
         now = averages[..., 0, 0].view(b, len(rates), -1)  # [B, n, 3K]
         now = now + rates[:, None] * (error[:, None] - now)
-        return now.reshape(b, -1, 1, 1).expand(b, now[0].numel(), g, g)
+        return now.reshape(b, -1, 1, 1).expand(b, averages.shape[1], g, g)
 
-    def _averages_on_footprints(self, averages: torch.Tensor, positions: torch.Tensor) -> torch.Tensor:
+    def _averages_on_footprints(self, averages: torch.Tensor, masks: torch.Tensor) -> torch.Tensor:
         """What the policy sees of the averages [B, 3Kn, G, G]: each sphere's, squashed by tanh at
-        scales.error_average_scale, on that sphere's footprint mask."""
+        scales.error_average_scale, on that sphere's footprint mask (masks [B, K, G, G], models.features)."""
         c = self.config
         b, g = averages.shape[0], averages.shape[-1]
-        mask = footprint_mask(positions[..., :2].to(averages), c.scales)  # [B, K, G, G]
         squashed = torch.tanh(averages / c.scales.error_average_scale).view(b, -1, c.num_spheres, 3, g, g)
-        return (squashed * mask[:, None, :, None]).view(b, -1, g, g)
+        return (squashed * masks[:, None, :, None]).view(b, -1, g, g)
