@@ -15,6 +15,12 @@ simulator does not allow it. Writes results/open_loop/<task>.json.
 `--objective stillness` adds to that loss the path the sphere travels after its first `settle_steps` steps:
 how still can any sequence of outputs hold a sphere? The path a held sphere travels is what the path-excess
 metric counts after arrival. Writes results/open_loop/<task>_stillness.json.
+
+    fluid-streams open-loop --task two_objects --objective sides --episodes 4 13 15 26 --steps 400
+
+`--objective sides` (two_objects only) counts instead how far each sphere is short of its side (x <= 15 for
+sphere 1, x >= 85 for sphere 2), beyond `margin` units, at every step: can any sequence of outputs bring a pair
+that the policy does not, past each other and onto their sides? Writes results/open_loop/two_objects_sides.json.
 """
 
 from __future__ import annotations
@@ -50,6 +56,14 @@ def straying_loss(distances: torch.Tensor, margin: float) -> torch.Tensor:
     return (torch.relu(distances - margin) ** 2 + 0.01 * distances**2).mean(dim=(1, 2))  # [B]
 
 
+def sides_loss(positions: torch.Tensor, margin: float) -> torch.Tensor:
+    """Two objects, per episode: mean over steps of each sphere's shortfall of its side squared, the side taken
+    `margin` units further out (sphere 1: x <= LEFT_SIDE - margin, sphere 2: x >= RIGHT_SIDE + margin)."""
+    x = positions[..., 0]  # [B, T, 2]
+    short = torch.stack([x[..., 0] - (metrics.LEFT_SIDE - margin), (metrics.RIGHT_SIDE + margin) - x[..., 1]], -1)
+    return (torch.relu(short) ** 2).sum(dim=-1).mean(dim=1)  # [B]
+
+
 def path_after(positions: torch.Tensor, settle_steps: int) -> torch.Tensor:
     """[B]: the length of the spheres' path [B, T, K, 3] from step `settle_steps` on, summed over the spheres.
 
@@ -67,7 +81,7 @@ def main(
     iterations: int = 30,
     lr: float = 0.05,
     margin: float = 2.5,
-    objective: Literal["straying", "stillness"] = "straying",
+    objective: Literal["straying", "stillness", "sides"] = "straying",
     settle_steps: int = 50,
     policy: str = "",
     resolution: int = 32,
@@ -78,16 +92,17 @@ def main(
     """Optimise open-loop emitter outputs for some evaluation episodes of a task, from a policy's rollout.
 
     Args:
-        task: a one-sphere task (keep, keep_wind, move, move_wind, energy).
+        task: a one-sphere task (keep, keep_wind, move, move_wind, energy); two_objects for "sides".
         episodes: indices into the task's 100 seeded evaluation episodes.
         steps: episode length to optimise.
         iterations: Adam steps.
         lr: Adam learning rate on the outputs' logits.
-        margin: distance to the goal (domain units) from which straying is penalised.
-        objective: "straying" (distance beyond the margin) or "stillness" (that plus the path length travelled
-            after `settle_steps`).
+        margin: distance to the goal (domain units) from which straying is penalised; for "sides", how far
+            beyond its side a sphere is asked to go.
+        objective: "straying" (distance beyond the margin), "stillness" (that plus the path length travelled
+            after `settle_steps`) or "sides" (two_objects: each sphere's shortfall of its side).
         settle_steps: steps at the start whose motion the path after settling leaves out (the stillness term;
-            reported for either objective).
+            reported for the one-sphere objectives).
         policy: warm-start policy (pretrained name or directory); "" uses the task's.
         resolution: simulation grid (the evaluation's 32).
         seed: the evaluation's episode seed.
@@ -95,8 +110,13 @@ def main(
         out: output JSON; "" -> results/open_loop/<task>.json.
     """
     spec = get_task(task)
-    if spec.eval.num_spheres != 1:
-        raise ValueError(f"open-loop optimisation takes one-sphere tasks, '{task}' has {spec.eval.num_spheres}")
+    if objective == "sides" and spec.kind != "two_objects":
+        raise ValueError(f"the sides objective is the two_objects task's, not '{task}''s")
+    if objective != "sides" and spec.eval.num_spheres != 1:
+        raise ValueError(
+            f"the {objective} objective takes one-sphere tasks, '{task}' has {spec.eval.num_spheres} "
+            "(two_objects: --objective sides)"
+        )
     drawn_all = sample_episodes(
         spec.eval, 100, torch.Generator().manual_seed(seed), sim.SimConfig(resolution=resolution)
     )
@@ -104,11 +124,13 @@ def main(
         raise ValueError(f"episodes must be indices in 0..{drawn_all.goals.shape[0] - 1}, got {list(episodes)}")
     if steps < 1 or iterations < 0 or lr <= 0 or margin < 0:
         raise ValueError("steps must be >= 1, iterations >= 0, lr > 0 and margin >= 0")
-    if not 0 <= settle_steps < steps - 1:
+    if objective != "sides" and not 0 <= settle_steps < steps - 1:
         raise ValueError(f"settle_steps must be in [0, steps - 1) = [0, {steps - 1}), got {settle_steps}")
     torch.set_num_threads(threads)
     drawn = drawn_all.select(torch.tensor(episodes))
-    world = sim.World(sim.SimConfig(resolution=resolution, smoke=False), batch_size=len(episodes), num_spheres=1)
+    world = sim.World(
+        sim.SimConfig(resolution=resolution, smoke=False), batch_size=len(episodes), num_spheres=spec.eval.num_spheres
+    )
     net = load_pretrained(policy or spec.policy)
     _, policy_outputs = rollout(net, world, drawn, steps)  # [B, T, G, G]
     logits = torch.logit(policy_outputs.clamp(1e-3, 1 - 1e-3)).requires_grad_(True)
@@ -116,15 +138,20 @@ def main(
     goals = drawn.goals.to(world.device, world.dtype)
     began, history, paths = time.monotonic(), [], []
     for iteration in range(iterations + 1):
-        positions = held_positions(world, drawn, logits)  # [B, T, 1, 3]
-        distances = (positions - goals[:, None]).norm(dim=-1)  # [B, T, 1]
-        path = path_after(positions, settle_steps)  # [B]
-        history.append([round(d, 2) for d in distances.detach().amax(dim=(1, 2)).tolist()])
-        paths.append([round(p, 3) for p in path.detach().tolist()])
-        print(f"iteration {iteration:3d}  max distance {history[-1]}  path after settling {paths[-1]}", flush=True)
+        positions = held_positions(world, drawn, logits)  # [B, T, K, 3]
+        if objective == "sides":
+            history.append([[round(x, 2) for x in pair] for pair in positions.detach()[:, -1, :, 0].tolist()])
+            print(f"iteration {iteration:3d}  final x of spheres 1 and 2 {history[-1]}", flush=True)
+            loss = sides_loss(positions, margin)
+        else:
+            distances = (positions - goals[:, None]).norm(dim=-1)  # [B, T, 1]
+            path = path_after(positions, settle_steps)  # [B]
+            history.append([round(d, 2) for d in distances.detach().amax(dim=(1, 2)).tolist()])
+            paths.append([round(p, 3) for p in path.detach().tolist()])
+            print(f"iteration {iteration:3d}  max distance {history[-1]}  path after settling {paths[-1]}", flush=True)
+            loss = straying_loss(distances, margin) + (path if objective == "stillness" else 0.0)
         if iteration == iterations:
             break
-        loss = straying_loss(distances, margin) + (path if objective == "stillness" else 0.0)
         optimiser.zero_grad()
         loss.sum().backward()
         torch.nn.utils.clip_grad_norm_([logits], 10.0)  # the rollout's gradient can spike; Adam rescales anyway
@@ -133,7 +160,7 @@ def main(
         "task": task,
         "policy": policy or spec.policy,
         "episodes": list(episodes),
-        "goals": drawn.goals[:, 0].tolist(),
+        "goals": drawn.goals.tolist() if objective == "sides" else drawn.goals[:, 0].tolist(),
         "steps": steps,
         "iterations": iterations,
         "lr": lr,
@@ -142,16 +169,28 @@ def main(
         "settle_steps": settle_steps,
         "resolution": resolution,
         "wall_seconds": round(time.monotonic() - began, 1),
-        "policy_max_distance": history[0],
-        "optimised_max_distance": history[-1],
-        "held_within_5": [d < metrics.WITHIN for d in history[-1]],
-        "max_distance_by_iteration": history,
-        "policy_path_after_settling": paths[0],
-        "optimised_path_after_settling": paths[-1],
-        "path_after_settling_by_iteration": paths,
         "optimised_volume": torch.sigmoid(logits.detach()).mean(dim=(1, 2, 3)).tolist(),
     }
-    suffix = "_stillness" if objective == "stillness" else ""
+    if objective == "sides":
+        on_sides = [[x1 <= metrics.LEFT_SIDE and x2 >= metrics.RIGHT_SIDE for x1, x2 in xs] for xs in history]
+        result |= {
+            "policy_final_x": history[0],
+            "optimised_final_x": history[-1],
+            "policy_on_their_sides": on_sides[0],
+            "optimised_on_their_sides": on_sides[-1],
+            "final_x_by_iteration": history,
+        }
+    else:
+        result |= {
+            "policy_max_distance": history[0],
+            "optimised_max_distance": history[-1],
+            "held_within_5": [d < metrics.WITHIN for d in history[-1]],
+            "max_distance_by_iteration": history,
+            "policy_path_after_settling": paths[0],
+            "optimised_path_after_settling": paths[-1],
+            "path_after_settling_by_iteration": paths,
+        }
+    suffix = "" if objective == "straying" else f"_{objective}"
     out_path = pathlib.Path(out) if out else RESULTS_DIR / "open_loop" / f"{task}{suffix}.json"
     out_path.parent.mkdir(parents=True, exist_ok=True)
     out_path.write_text(json.dumps(result, indent=2) + "\n")

@@ -44,9 +44,30 @@ def test_descending_the_open_loop_loss_holds_a_falling_sphere_closer():
     assert losses[-1] < 0.25 * losses[0]
 
 
+def test_sides_loss_counts_each_spheres_shortfall_of_its_side_beyond_the_margin():
+    # [B=1, T=2, K=2, 3]: step 0 both short (sphere 1 by 5 + 2, sphere 2 by 3 + 2), step 1 both on their sides
+    positions = torch.zeros(1, 2, 2, 3)
+    positions[0, :, 0, 0] = torch.tensor([20.0, 12.0])
+    positions[0, :, 1, 0] = torch.tensor([82.0, 88.0])
+    assert open_loop.sides_loss(positions, margin=2.0).tolist() == pytest.approx([(49 + 25) / 2])
+    assert open_loop.sides_loss(positions, margin=0.0).tolist() == pytest.approx([(25 + 9) / 2])
+
+
+def test_the_sides_objective_brings_the_two_spheres_towards_their_sides(tmp_path):
+    out = tmp_path / "two_objects_sides.json"
+    run = dict(task="two_objects", episodes=(4,), steps=20, iterations=3, lr=0.3, resolution=8, threads=1)
+    result = open_loop.main(**run, objective="sides", out=str(out))
+    assert out.exists() and len(result["final_x_by_iteration"]) == 4
+    (x1_before, x2_before), (x1_after, x2_after) = result["policy_final_x"][0], result["optimised_final_x"][0]
+    assert x1_after < x1_before and x2_after > x2_before
+    assert result["optimised_on_their_sides"] == [False]  # 20 steps are too few to get there
+
+
 def test_open_loop_rejects_bad_requests(tmp_path):
-    with pytest.raises(ValueError, match="one-sphere"):
+    with pytest.raises(ValueError, match="one-sphere tasks.*--objective sides"):
         open_loop.main(task="two_objects", out=str(tmp_path / "x.json"))
+    with pytest.raises(ValueError, match="two_objects task's"):
+        open_loop.main(task="keep", objective="sides", out=str(tmp_path / "x.json"))
     with pytest.raises(ValueError, match="indices in 0..99"):
         open_loop.main(task="keep", episodes=(100,), out=str(tmp_path / "x.json"))
     with pytest.raises(ValueError, match="steps must be >= 1"):
