@@ -411,6 +411,12 @@ OBSERVATION_GAINS = (
 )
 # Controller fields no weight depends on, which a fine-tune may change as well.
 WEIGHTLESS_FIELDS = ("dropout", "emitter_reach", "emitter_reach_ramp")
+# The layers that learn at a scale of their own, and the TrainConfig field that sets it.
+LAYER_LR_SCALES = {
+    "error_stem": "error_maps_lr_scale",
+    "trace_stem": "output_traces_lr_scale",
+    "average_stem": "error_averages_lr_scale",
+}
 
 
 def _with_changeable_fields(source: ControllerConfig, target: ControllerConfig) -> ControllerConfig:
@@ -487,7 +493,7 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
         raise ValueError(f"ceiling must be >= 0, got {cfg.ceiling}")
     if not (cfg.passing >= 0 and cfg.passing_width > 0):
         raise ValueError(f"need passing >= 0 and passing_width > 0, got {cfg.passing}, {cfg.passing_width}")
-    for scale in ("error_maps_lr_scale", "output_traces_lr_scale", "error_averages_lr_scale"):
+    for scale in LAYER_LR_SCALES.values():
         if not getattr(cfg, scale) > 0:
             raise ValueError(f"{scale} must be > 0, got {getattr(cfg, scale)}")
     if not cfg.kick_speed >= 0:
@@ -559,11 +565,7 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
     policy.to(device).train()
     # One parameter group for the rest of the network, first (as checkpoints expect), and one for each layer
     # that learns at a scale of its own.
-    scaled_layers = {
-        "error_stem": cfg.error_maps_lr_scale,
-        "trace_stem": cfg.output_traces_lr_scale,
-        "average_stem": cfg.error_averages_lr_scale,
-    }
+    scaled_layers = {layer: getattr(cfg, scale) for layer, scale in LAYER_LR_SCALES.items()}
     by_layer: dict[str, list] = {"": []}
     for name, parameter in policy.named_parameters():
         layer = name.split(".")[0]
@@ -678,9 +680,7 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
                             "path_weight": cfg.path_weight,
                             "lr": cfg.lr,
                             "lr_final": cfg.lr_final,
-                            "error_maps_lr_scale": cfg.error_maps_lr_scale,
-                            "output_traces_lr_scale": cfg.output_traces_lr_scale,
-                            "error_averages_lr_scale": cfg.error_averages_lr_scale,
+                            **{scale: getattr(cfg, scale) for scale in LAYER_LR_SCALES.values()},
                             "init_from": init_from,
                             "alongside": cfg.alongside,
                             "episode_steps": [cfg.min_steps, cfg.max_steps],
