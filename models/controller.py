@@ -237,6 +237,17 @@ class RecurrentConvController(nn.Module):
             traces = traces + rates * (outputs.unsqueeze(1) - traces)  # [B, traces, G, G]
         return outputs, torch.cat([h, traces, averages], dim=1)
 
+    def shifted_traces(self, h: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
+        """h as forward returned it ([B, state_channels, G, G]), its output traces moved as if the emitters had
+        got the outputs forward returned plus `shift` ([B, G, G]): an ensemble's (models.ensemble) emitters get the
+        members' mean, not this policy's own. Without output traces, h as it is."""
+        c = self.config
+        if not c.output_traces:
+            return h
+        h, traces, averages = h.split([c.hidden_channels, len(c.output_traces), c.average_channels], dim=1)
+        rates = self.trace_rates.to(traces.dtype)[:, None, None]  # [traces, 1, 1]
+        return torch.cat([h, traces + rates * shift.unsqueeze(1), averages], dim=1)
+
     def _averaged_errors(self, averages: torch.Tensor, positions: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
         """The error averages [B, 3Kn, G, G] (channel (tau, sphere, axis), each map one value) moved towards the
         present error goal - position (domain units), each at the rate 1 / tau; the present error counts at once."""

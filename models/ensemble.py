@@ -8,6 +8,10 @@ episode's rows of every member stacked along the channels. Two keep policies tha
 
     fluid-streams ensemble --policies keep_bptt240_more keep_errmaps --export keep_pair
 
+A member with output traces (models.controller) records in them the outputs it asks for, yet the emitters get
+the members' mean, so its memory of the flow is wrong in an ensemble; with `--shared-traces` every member's traces
+follow the mean instead.
+
 A saved ensemble is a directory with one sub-directory per member, each a policy as models.pretrained saves it.
 """
 
@@ -19,9 +23,12 @@ from torch import nn
 
 
 class EnsemblePolicy(nn.Module):
-    """policy(positions, velocities, goals, h) -> (mean of the members' outputs, h), one control step."""
+    """policy(positions, velocities, goals, h) -> (mean of the members' outputs, h), one control step.
 
-    def __init__(self, members: list[nn.Module]):
+    shared_traces: every member's output traces follow the mean the emitters get, not its own outputs.
+    """
+
+    def __init__(self, members: list[nn.Module], shared_traces: bool = False):
         super().__init__()
         if len(members) < 2:
             raise ValueError(f"an ensemble needs at least two policies, got {len(members)}")
@@ -34,6 +41,7 @@ class EnsemblePolicy(nn.Module):
                     f"member 0: {first.num_spheres}, {first.scales.grid}; ensemble members must agree on these"
                 )
         self.members = nn.ModuleList(members)
+        self.shared_traces = shared_traces
         # Each member's hidden state per episode: rows (1, or the symmetry count of a SymmetrisedPolicy) x channels.
         self.state_shapes = [tuple(member.initial_hidden(1).shape[:2]) for member in members]
 
@@ -50,6 +58,8 @@ class EnsemblePolicy(nn.Module):
         """positions, velocities, goals: [B, K, 3]; h as initial_hidden(B) -> outputs [B, G, G], h."""
         steps = [member(positions, velocities, goals, part) for member, part in zip(self.members, self._split(h))]
         outputs = torch.stack([u for u, _ in steps]).mean(dim=0)
+        if self.shared_traces:
+            steps = [(u, member.shifted_traces(h_m, outputs - u)) for member, (u, h_m) in zip(self.members, steps)]
         return outputs, self._joined([h_m for _, h_m in steps])
 
     def _joined(self, states: list[torch.Tensor]) -> torch.Tensor:
@@ -75,12 +85,13 @@ class EnsemblePolicy(nn.Module):
         ]
 
 
-def main(policies: list[str], export: str) -> None:
+def main(policies: list[str], export: str, shared_traces: bool = False) -> None:
     """Save the output ensemble of `policies` as models/pretrained/<export>/.
 
     Args:
         policies: two or more pretrained policy names or directories (none an ensemble itself).
         export: name of the new pretrained policy.
+        shared_traces: every member's output traces follow the outputs the emitters get, the members' mean.
     """
     from models import pretrained  # here, not at the top: models.pretrained imports this module
 
@@ -91,10 +102,11 @@ def main(policies: list[str], export: str) -> None:
     for name, member in zip(policies, members):
         if isinstance(member, EnsemblePolicy):
             raise ValueError(f"policy '{name}' is an ensemble already; name its members instead")
-    ensemble = EnsemblePolicy(members)
+    ensemble = EnsemblePolicy(members, shared_traces)
     ensemble.training_info = {"ensemble_of": list(policies)}
     pretrained.save_policy(ensemble, target, ensemble.training_info)
-    print(f"saved {export}: the outputs of {', '.join(policies)} averaged")
+    shared = ", their output traces following the mean" if shared_traces else ""
+    print(f"saved {export}: the outputs of {', '.join(policies)} averaged{shared}")
 
 
 if __name__ == "__main__":

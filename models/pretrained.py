@@ -37,7 +37,10 @@ def save_policy(
         names = [f"member_{i}" for i in range(len(policy.members))]
         for name, member in zip(names, policy.members):
             save_policy(member, directory / name, getattr(member, "training_info", {}))
-        _write_config(directory, {"ensemble": names, "training": training or {}})
+        config = {"ensemble": names, "training": training or {}}
+        if policy.shared_traces:
+            config["shared_traces"] = True
+        _write_config(directory, config)
         return
     symmetries = None
     if isinstance(policy, SymmetrisedPolicy):
@@ -73,8 +76,11 @@ def _load_ensemble(directory: pathlib.Path, data: dict, device) -> EnsemblePolic
     for name, member in zip(names, members):
         if isinstance(member, EnsemblePolicy):
             raise ValueError(f"{config_path}: member '{name}' is an ensemble itself")
+    shared_traces = data.get("shared_traces", False)
+    if not isinstance(shared_traces, bool):
+        raise ValueError(f"{config_path}: 'shared_traces' must be true or false, got {shared_traces!r}")
     try:
-        ensemble = EnsemblePolicy(members)
+        ensemble = EnsemblePolicy(members, shared_traces)
     except ValueError as err:
         raise ValueError(f"{config_path}: {err}") from err
     ensemble.training_info = {**data.get("training", {}), "sim": members[0].training_info.get("sim")}

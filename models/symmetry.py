@@ -56,6 +56,13 @@ def _outputs_to_table(u: torch.Tensor, s: Symmetry) -> torch.Tensor:
     return u.transpose(-1, -2) if s.swap_xy else u
 
 
+def _table_to_outputs(u: torch.Tensor, s: Symmetry) -> torch.Tensor:
+    """The inverse of _outputs_to_table: emitter outputs [B, G, G] on the table -> the same in the frame of s."""
+    u = u.transpose(-1, -2) if s.swap_xy else u
+    dims = [d for d, mirrored in ((-2, s.mirror_x), (-1, s.mirror_y)) if mirrored]
+    return u.flip(dims) if dims else u
+
+
 def task_symmetries(num_spheres: int, fixed_goals=None, domain_size: float = 100.0) -> list[Symmetry]:
     """The symmetries of D4 that map a task's goals onto themselves, the identity first.
 
@@ -120,6 +127,12 @@ class SymmetrisedPolicy(nn.Module):
         per_symmetry = outputs.chunk(len(self.symmetries))
         back = [_outputs_to_table(u, s) for u, s in zip(per_symmetry, self.symmetries)]
         return torch.stack(back).mean(dim=0), h
+
+    def shifted_traces(self, h: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
+        """h [S * B, C, G, G] with every copy's output traces moved by `shift` [B, G, G] (on the table), seen in
+        that copy's frame (RecurrentConvController.shifted_traces)."""
+        frames = torch.cat([_table_to_outputs(shift, s) for s in self.symmetries])  # [S * B, G, G]
+        return self.policy.shifted_traces(h, frames)
 
 
 def main(policy: str, task: str, export: str) -> None:

@@ -52,6 +52,52 @@ def test_outputs_are_the_mean_of_the_members_each_with_its_own_memory():
     assert not torch.allclose(_steps(members[0]), expected)
 
 
+def test_shared_traces_follow_the_outputs_the_emitters_get():
+    # A member with output traces beside one without: with shared traces its traces are the exponential average
+    # of the ensemble's outputs; without, of its own. The member without traces is untouched either way.
+    traced, plain = _controller(3, output_traces=(4.0, 2.0)), _controller(0)
+    torch.nn.init.normal_(traced.trace_stem.weight, std=0.1)
+    rates = torch.tensor([1 / 4.0, 1 / 2.0])[:, None, None, None]  # [traces, 1, 1, 1]
+    final_traces = []
+    for shared in (False, True):
+        pair = EnsemblePolicy([traced, plain], shared_traces=shared)
+        torch.manual_seed(11)
+        positions, velocities = 15 + 70 * torch.rand(2, 1, 3), 0.3 * torch.randn(2, 1, 3)
+        goals = 15 + 35 * torch.rand(2, 1, 3)
+        h, h_traced, h_plain = pair.initial_hidden(2), traced.initial_hidden(2), plain.initial_hidden(2)
+        expected = torch.zeros(2, 2, 8, 8)  # [traces, B, G, G]
+        for _ in range(3):
+            u, h = pair(positions, velocities, goals, h)
+            own, h_traced = traced(positions, velocities, goals, h_traced)
+            _, h_plain = plain(positions, velocities, goals, h_plain)
+            expected = expected + rates * ((u if shared else own) - expected)
+            positions = positions + velocities
+        traces = h[:, 16:18].transpose(0, 1)  # after the traced member's 16 hidden channels
+        torch.testing.assert_close(traces, expected)
+        torch.testing.assert_close(h[:, 18:], h_plain)
+        final_traces.append(traces)
+    assert not torch.allclose(*final_traces)
+
+
+def test_shared_traces_move_every_symmetric_copys_traces_in_its_own_frame():
+    # Copies of one symmetrised policy alone emit their mean already, so a pair of two identical such policies
+    # emits what either does alone, with or without shared traces; a shift on the table moves each copy's
+    # traces by the shift as that copy sees the emitters.
+    torch.manual_seed(5)
+    symmetrised = SymmetrisedPolicy(_controller(3, output_traces=(4.0,)), task_symmetries(1))
+    torch.nn.init.normal_(symmetrised.policy.trace_stem.weight, std=0.1)
+    alone = _steps(symmetrised)
+    torch.testing.assert_close(_steps(EnsemblePolicy([symmetrised, symmetrised], shared_traces=True)), alone)
+    h = symmetrised.initial_hidden(1)
+    shift = torch.zeros(1, 8, 8)
+    shift[0, 1, 6] = 1.0  # one emitter, at x index 1, y index 6
+    moved = symmetrised.shifted_traces(h, shift)[:, 16]  # [8 copies, G, G]
+    corners = {(i, j) for copy in moved for i, j in copy.nonzero().tolist()}
+    assert corners == {(1, 6), (6, 1), (1, 1), (6, 6)}  # the emitter's images under the 8 symmetries
+    torch.testing.assert_close(moved.sum(), torch.tensor(8 / 4.0))  # rate 1 / tau at one emitter per copy
+    torch.testing.assert_close(moved[0, 1, 6], torch.tensor(1 / 4.0))  # the identity copy sees it where it is
+
+
 def test_an_emitter_reach_gates_every_member():
     pair = with_emitter_reach(
         EnsemblePolicy([_controller(0), SymmetrisedPolicy(_controller(1), task_symmetries(1))]), 20.0
@@ -68,6 +114,24 @@ def test_a_saved_ensemble_loads_with_the_same_outputs(tmp_path):
     assert isinstance(loaded, EnsemblePolicy) and isinstance(loaded.members[1], SymmetrisedPolicy)
     assert loaded.training_info == {"ensemble_of": ["a", "b"], "sim": {"resolution": 32}}
     torch.testing.assert_close(_steps(loaded), _steps(pair))
+
+
+def test_shared_traces_are_saved_loaded_and_checked(tmp_path, monkeypatch):
+    monkeypatch.setattr(pretrained, "PRETRAINED_DIR", tmp_path)
+    traced = _controller(3, output_traces=(4.0,))
+    torch.nn.init.normal_(traced.trace_stem.weight, std=0.1)
+    pretrained.save_policy(traced, tmp_path / "traced")
+    pretrained.save_policy(_controller(0), tmp_path / "plain")
+    ensemble.main(["traced", "plain"], "shared", shared_traces=True)
+    ensemble.main(["traced", "plain"], "own")
+    shared, own = pretrained.load_pretrained("shared"), pretrained.load_pretrained("own")
+    assert shared.shared_traces and not own.shared_traces
+    torch.testing.assert_close(_steps(shared), _steps(EnsemblePolicy([traced, _controller(0)], shared_traces=True)))
+    assert not torch.allclose(_steps(shared), _steps(own))
+    config = tmp_path / "shared" / "config.json"
+    config.write_text(json.dumps({**json.loads(config.read_text()), "shared_traces": "yes"}))
+    with pytest.raises(ValueError, match="'shared_traces' must be true or false"):
+        pretrained.load_policy(tmp_path / "shared")
 
 
 def test_unlike_members_and_nested_or_broken_ensembles_are_refused(tmp_path):
