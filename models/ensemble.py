@@ -10,7 +10,7 @@ episode's rows of every member stacked along the channels. Two keep policies tha
 
 A member with output traces (models.controller) records in them the outputs it asks for, yet the emitters get
 the members' mean, so its memory of the flow is wrong in an ensemble; with `--shared-traces` every member's traces
-follow the mean instead.
+follow the mean instead (on keep it changed little: models/EXPERIMENTS.md, "keep_traces further").
 
 A saved ensemble is a directory with one sub-directory per member, each a policy as models.pretrained saves it.
 """

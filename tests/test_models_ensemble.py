@@ -81,9 +81,8 @@ def test_shared_traces_follow_the_outputs_the_emitters_get():
 
 def test_shared_traces_move_every_symmetric_copys_traces_in_its_own_frame():
     # Copies of one symmetrised policy alone emit their mean already, so a pair of two identical such policies
-    # emits what either does alone, with or without shared traces; a shift on the table moves each copy's
-    # traces by the shift as that copy sees the emitters.
-    torch.manual_seed(5)
+    # emits what either does alone, with shared traces too; a shift on the table moves each copy's traces by the
+    # shift as that copy sees the emitters.
     symmetrised = SymmetrisedPolicy(_controller(3, output_traces=(4.0,)), task_symmetries(1))
     torch.nn.init.normal_(symmetrised.policy.trace_stem.weight, std=0.1)
     alone = _steps(symmetrised)
