@@ -212,7 +212,7 @@ class RecurrentConvController(nn.Module):
         )  # [B, 7K (+ 5K), G, G]
         seen = MAPS_PER_SPHERE * c.num_spheres
         maps, errors = maps[:, :seen], maps[:, seen:]  # [B, 7K, G, G], [B, 5K or 0, G, G]
-        h, traces, averages = h.split([c.hidden_channels, len(c.output_traces), c.average_channels], dim=1)
+        h, traces, averages = self._state_parts(h)
         x = torch.cat([maps, self.hidden_dropout(h)], dim=1)  # [B, 7K + M_h, G, G]
         x = self.stem(self.input_norm(x))  # [B, M_theta, G, G]
         if c.error_maps:
@@ -244,9 +244,14 @@ class RecurrentConvController(nn.Module):
         c = self.config
         if not c.output_traces:
             return h
-        h, traces, averages = h.split([c.hidden_channels, len(c.output_traces), c.average_channels], dim=1)
+        h, traces, averages = self._state_parts(h)
         rates = self.trace_rates.to(traces.dtype)[:, None, None]  # [traces, 1, 1]
         return torch.cat([h, traces + rates * shift.unsqueeze(1), averages], dim=1)
+
+    def _state_parts(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The passed-on state [B, state_channels, G, G] -> hidden state, output traces, error averages."""
+        c = self.config
+        return h.split([c.hidden_channels, len(c.output_traces), c.average_channels], dim=1)
 
     def _averaged_errors(self, averages: torch.Tensor, positions: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
         """The error averages [B, 3Kn, G, G] (channel (tau, sphere, axis), each map one value) moved towards the

@@ -48,19 +48,21 @@ def _transform_vectors(v: torch.Tensor, s: Symmetry, domain_size: float, is_posi
     return v * sign + shift
 
 
+def _mirrored(u: torch.Tensor, s: Symmetry) -> torch.Tensor:
+    """Emitter maps [B, G, G] (i along x) flipped along the axes that s mirrors."""
+    dims = [d for d, mirrored in ((-2, s.mirror_x), (-1, s.mirror_y)) if mirrored]
+    return u.flip(dims) if dims else u
+
+
 def _outputs_to_table(u: torch.Tensor, s: Symmetry) -> torch.Tensor:
     """Emitter outputs [B, G, G] (i along x) chosen in the frame of s -> the same emitters on the table."""
-    dims = [d for d, mirrored in ((-2, s.mirror_x), (-1, s.mirror_y)) if mirrored]
-    if dims:
-        u = u.flip(dims)
+    u = _mirrored(u, s)
     return u.transpose(-1, -2) if s.swap_xy else u
 
 
 def _table_to_outputs(u: torch.Tensor, s: Symmetry) -> torch.Tensor:
     """The inverse of _outputs_to_table: emitter outputs [B, G, G] on the table -> the same in the frame of s."""
-    u = u.transpose(-1, -2) if s.swap_xy else u
-    dims = [d for d, mirrored in ((-2, s.mirror_x), (-1, s.mirror_y)) if mirrored]
-    return u.flip(dims) if dims else u
+    return _mirrored(u.transpose(-1, -2) if s.swap_xy else u, s)
 
 
 def task_symmetries(num_spheres: int, fixed_goals=None, domain_size: float = 100.0) -> list[Symmetry]:
