@@ -71,7 +71,8 @@ forward per backpropagated step.
 policies take, so the loss sees the controller that is evaluated.
 `--alongside P` (not in the paper) trains the policy as a further member of an output ensemble (models.ensemble)
 with the pretrained policy P, or P's members, which stay frozen: the loss sees the averaged outputs, so the new
-member learns to mend what P gets wrong rather than to be good alone; the export is the whole ensemble.
+member learns to mend what P gets wrong rather than to be good alone; the export is the whole ensemble (the
+shipped keep's second member was trained so: models/EXPERIMENTS.md, keep_pair_cotrain).
 Every iteration's randomness (episodes, length, dropout) is seeded by (seed, rank, iteration), so a resumed
 run replays exactly what an uninterrupted one would have done. The policy sees only sphere state, so most
 iterations can run on a coarse grid and the last `final_iterations` on the paper's 32^3 (curriculum).
