@@ -48,6 +48,11 @@ for more of those crossings.
 default): in most of two_objects' failures a sphere is lifted above the goal box and held up there by the flow
 built under it, and the goal error's pull on z, 2 (z - g_z), is outweighed by its pull across the table until
 the sphere is already high.
+`--flow-energy F` adds (F / N) * sum_k flow_energy_term (not in the paper; 0 by default): the mean square of the
+fluid's velocity less the wind's over the domain, in units of the fastest jet's. With its fluid set at rest
+mid-episode the shipped two_objects brings both spheres to their side in 96% of the episodes, not 84% (README,
+Results): the flow built by the episode's first part, which the policy cannot see, holds the sphere left behind.
+The emission penalty charges a jet while it blows; this term charges the flow it leaves for as long as it lasts.
 `--kick-speed S` pushes every sphere at the start of the backpropagated window, in a random direction at a
 speed uniform in [0, S] units per time (not in the paper; 0 by default): the keep policy fails by drifting off a
 goal it has held for hundreds of steps (README, Results), but its windows mostly start with a sphere already
@@ -101,6 +106,7 @@ from models.pretrained import sim_mismatch
 from models.symmetry import SymmetrisedPolicy, task_symmetries
 from models.tasks import Scenario, get_task, pushed, random_pushes, sample_episodes
 from sim.rollout import advance
+from sim.wind import uniform_wind
 
 
 @dataclasses.dataclass(frozen=True)
@@ -138,6 +144,7 @@ class TrainConfig:
     passing_width: float = 25.0  # the separation across x, units, that a crossing pair is asked for (2 radii + 5)
     ceiling: float = 0.0  # weight C of (1/N) sum_k max(z_k - ceiling_height, 0)^2 per sphere
     ceiling_height: float = 50.0  # height, units, above which the ceiling term counts (the goals' highest: 50)
+    flow_energy: float = 0.0  # weight phi of (1/N) sum_k flow_energy_term: the flow the emitters have built
     goal_error: Literal["distance", "side"] = "distance"  # |x - g|^2 (paper), or two objects' shortfall of its side
     distance_norm: Literal["squared", "absolute"] = "squared"  # the goal error squared (paper), or its norm
     side_margin: float = 5.0  # goal_error "side": a sphere counts as delivered this far past its side line, units
@@ -206,6 +213,17 @@ def stillness_term(
     return (nearness * speed).sum(dim=1)
 
 
+def flow_energy_term(state: sim.SimState, max_emitter_speed: float) -> torch.Tensor:
+    """[B]: the mean square of the fluid's velocity less the wind's, over every face, in units of the fastest jet's.
+
+    The flow an episode builds up stays after the jets that built it have turned elsewhere, and the policy cannot
+    see it (README, Results: two_objects with its fluid set at rest mid-episode).
+    """
+    resolution = state.velocity_x.shape[-1]
+    built = [v - w for v, w in zip(state.velocity, uniform_wind(state.wind, resolution))]
+    return sum(component.pow(2).mean(dim=(1, 2, 3)) for component in built) / max_emitter_speed**2
+
+
 def passing_term(positions: torch.Tensor, goals: torch.Tensor, radius: float, cfg: TrainConfig) -> torch.Tensor:
     """[B]: one step's sum over sphere pairs still to pass each other of max(W - s, 0)^2, W = cfg.passing_width.
 
@@ -264,6 +282,7 @@ def _episode_loss(
     motion = torch.zeros_like(path)  # sum_k max(1 - |x_k - g| / R, 0) |v_k|^2 or |v_k| (cfg.stillness_norm), [B]
     crowding = torch.zeros_like(path)  # sum_k passing_term, [B]
     height = torch.zeros_like(path)  # sum_k max(z_k - ceiling_height, 0)^2, [B]
+    flow = torch.zeros_like(path)  # sum_k flow_energy_term, [B]
     changes = 0  # terms in those sums: one fewer than the window's steps without a warm-up
     for _ in range(window):
         outputs, h = policy(state.positions, state.velocities, goals, h)  # [B, G, G]
@@ -278,6 +297,8 @@ def _episode_loss(
             motion = motion + stillness_term(state.positions, state.velocities, goals, cfg)
         if cfg.ceiling > 0:
             height = height + (torch.relu(state.positions[..., 2] - cfg.ceiling_height) ** 2).sum(dim=1)
+        if cfg.flow_energy > 0:
+            flow = flow + flow_energy_term(state, world.cfg.max_emitter_speed)
         if cfg.passing > 0:
             crowding = crowding + passing_term(state.positions, goals, world.cfg.sphere_radius, cfg)
         energy = energy + (outputs**2 if cfg.energy_norm == "squared" else outputs).sum(dim=(1, 2))
@@ -289,7 +310,13 @@ def _episode_loss(
             changes += 1
         previous = outputs
     final = goal_error_term(state.positions, goals, cfg).sum(dim=1)  # [B]
-    shaping = cfg.excursion * excursion + cfg.stillness * motion + cfg.passing * crowding + cfg.ceiling * height
+    shaping = (
+        cfg.excursion * excursion
+        + cfg.stillness * motion
+        + cfg.passing * crowding
+        + cfg.ceiling * height
+        + cfg.flow_energy * flow
+    )
     loss = (final + (cfg.path_weight * path + shaping) / window + beta * energy + cfg.smoothness * change).mean()
     return loss, (state.positions - goals).detach().norm(dim=-1), volume / window, change_mean / max(changes, 1)
 
@@ -492,6 +519,8 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
         raise ValueError(f"need stillness >= 0 and stillness_radius > 0, got {cfg.stillness}, {cfg.stillness_radius}")
     if not cfg.ceiling >= 0:
         raise ValueError(f"ceiling must be >= 0, got {cfg.ceiling}")
+    if not cfg.flow_energy >= 0:
+        raise ValueError(f"flow_energy must be >= 0, got {cfg.flow_energy}")
     if not (cfg.passing >= 0 and cfg.passing_width > 0):
         raise ValueError(f"need passing >= 0 and passing_width > 0, got {cfg.passing}, {cfg.passing_width}")
     for scale in LAYER_LR_SCALES.values():
@@ -675,6 +704,7 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
                             "kick_speed": cfg.kick_speed,
                             "passing": [cfg.passing, cfg.passing_width],
                             "ceiling": [cfg.ceiling, cfg.ceiling_height],
+                            "flow_energy": cfg.flow_energy,
                             "start_pool": [cfg.start_pool, cfg.pool_share],
                             "goal_error": [cfg.goal_error, cfg.side_margin],
                             "distance_norm": cfg.distance_norm,

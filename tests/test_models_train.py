@@ -574,3 +574,23 @@ def test_ceiling_penalises_only_height_above_it():
     assert twice - plain == pytest.approx(2 * (once - plain), rel=1e-4)
     with pytest.raises(ValueError, match="ceiling must be >= 0"):
         train.main("move", train.TrainConfig(ceiling=-1.0, **TINY))
+
+
+def test_flow_energy_counts_only_the_flow_the_emitters_built():
+    world = sim.World(sim.SimConfig(resolution=8, smoke=False), batch_size=2, num_spheres=1)
+    wind = torch.tensor([[0.8, -0.4], [0.0, 0.0]], dtype=world.dtype)
+    state = world.reset(positions=torch.full((2, 1, 3), 50.0, dtype=world.dtype), wind=wind)
+    speed = world.cfg.max_emitter_speed
+    assert train.flow_energy_term(state, speed).abs().max() < 1e-12  # at rest, or moving with the wind only
+    for _ in range(5):
+        state = world.step(state, torch.ones(2, 8, 8, dtype=world.dtype))
+    built = train.flow_energy_term(state, speed)
+    assert (built > 1e-3).all() and (built < 1.0).all()  # the jets' flow, below the fastest jet's everywhere
+
+    plain = _shaped_loss("move")
+    # weights whose term stands well above the float32 rounding of a loss in the thousands
+    once, twice = _shaped_loss("move", flow_energy=1000.0), _shaped_loss("move", flow_energy=2000.0)
+    assert once > plain
+    assert twice - plain == pytest.approx(2 * (once - plain), rel=1e-4)
+    with pytest.raises(ValueError, match="flow_energy must be >= 0"):
+        train.main("move", train.TrainConfig(flow_energy=-1.0, **TINY))
