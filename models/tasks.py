@@ -42,6 +42,9 @@ class Scenario:
     high_goal_share: float = 0.0  # share of episodes whose goal z is drawn from the upper half of the range only
     crossed_share: float | None = None  # two spheres: share starting crossed (x1 > x2); None: as drawn (~half)
     head_on_share: float = 0.0  # two spheres: share whose sphere 2 is moved to within HEAD_ON_GAP of sphere 1 in y
+    # random goals from the goal box widened by this in x, y and at the top (units), so that in training the
+    # evaluated box's edges are not the edges of what the policy has seen
+    goal_margin: float = 0.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -203,14 +206,22 @@ def sample_episodes(
         raise ValueError(f"crossed_share needs two spheres and a share in [0, 1], got {scenario.crossed_share} for {k}")
     if scenario.head_on_share and not (k == 2 and 0.0 <= scenario.head_on_share <= 1.0):
         raise ValueError(f"head_on_share needs two spheres and a share in [0, 1], got {scenario.head_on_share} for {k}")
+    margin = scenario.goal_margin
+    goal_low = (GOAL_LOW[0] - margin, GOAL_LOW[1] - margin, GOAL_LOW[2])
+    goal_high = (GOAL_HIGH[0] + margin, GOAL_HIGH[1] + margin, GOAL_HIGH[2] + margin)
+    inside = min(goal_low) >= sphere_radius and max(goal_high) <= domain_size - sphere_radius
+    if not (margin == 0 or (margin > 0 and inside)):
+        raise ValueError(
+            f"goal_margin must be >= 0 and keep every goal a sphere radius inside the domain, got {margin}"
+        )
     if scenario.fixed_goals is not None:
         if len(scenario.fixed_goals) != k:
             raise ValueError(f"scenario has {k} spheres but {len(scenario.fixed_goals)} fixed goals")
         goals = torch.tensor(scenario.fixed_goals, dtype=torch.float64).expand(b, k, 3).clone()
     else:
-        goals = _uniform((b, k, 3), GOAL_LOW, GOAL_HIGH, generator)
+        goals = _uniform((b, k, 3), goal_low, goal_high, generator)
         if scenario.high_goal_share > 0:  # folding the lower half of z onto the upper keeps those goals uniform
-            low, high = GOAL_LOW[2], GOAL_HIGH[2]
+            low, high = goal_low[2], goal_high[2]
             middle = (low + high) / 2
             high_goal = torch.rand(b, generator=generator, dtype=torch.float64) < scenario.high_goal_share
             folded = torch.where(goals[..., 2] < middle, goals[..., 2] + (middle - low), goals[..., 2])

@@ -53,6 +53,9 @@ fluid's velocity less the wind's over the domain, in units of the fastest jet's.
 mid-episode the shipped two_objects brings both spheres to their side in 96% of the episodes, not 84% (README,
 Results): the flow built by the episode's first part, which the policy cannot see, holds the sphere left behind.
 The emission penalty charges a jet while it blows; this term charges the flow it leaves for as long as it lasts.
+`--goal-margin m` draws the training goals from the goal box widened by m units in x, y and at the top (not in
+the paper; 0 by default): keep fails most at the box's edges (goals at z 45-50, low goals near a side; README,
+Results), which are also the edges of the goals it was trained on.
 `--kick-speed S` pushes every sphere at the start of the backpropagated window, in a random direction at a
 speed uniform in [0, S] units per time (not in the paper; 0 by default): the keep policy fails by drifting off a
 goal it has held for hundreds of steps (README, Results), but its windows mostly start with a sphere already
@@ -156,6 +159,7 @@ class TrainConfig:
     high_goal_share: float | None = None  # share of episodes with goal z in the upper half; None: the task's (0)
     crossed_share: float | None = None  # two objects: share of starts with sphere 1 right of sphere 2; None: ~half
     head_on_share: float | None = None  # two objects: share of starts moved head-on (models.tasks); None: the task's
+    goal_margin: float = 0.0  # goals drawn from the goal box widened by this in x, y and at the top (units)
     symmetrise: bool = False  # train the policy averaged over the task's symmetries (models.symmetry), as shipped
     seed: int = 0  # seeds the initial weights and every iteration's episodes
     device: str = "auto"  # "auto" (cuda if available), "cpu", "cuda", "cuda:N"
@@ -543,6 +547,8 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
         scenario = dataclasses.replace(scenario, crossed_share=cfg.crossed_share)
     if cfg.head_on_share is not None:
         scenario = dataclasses.replace(scenario, head_on_share=cfg.head_on_share)
+    if cfg.goal_margin:
+        scenario = dataclasses.replace(scenario, goal_margin=cfg.goal_margin)
     if cfg.passing > 0 and scenario.num_spheres < 2:
         raise ValueError(f"passing needs two or more spheres to pass each other; task '{task}' has one")
     if not 0.0 <= cfg.pool_share <= 1.0:
@@ -718,6 +724,7 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
                             "high_goal_share": scenario.high_goal_share,
                             "crossed_share": scenario.crossed_share,
                             "head_on_share": scenario.head_on_share,
+                            "goal_margin": scenario.goal_margin,
                             "backprop_steps": cfg.backprop_steps,
                             "seed": cfg.seed,
                             "symmetrised_in_training": cfg.symmetrise,

@@ -56,6 +56,19 @@ def test_high_goal_share_moves_that_share_of_goals_to_the_upper_half():
         sample_episodes(dataclasses.replace(scenario, high_goal_share=1.5), 4, torch.Generator())
 
 
+def test_goal_margin_widens_the_goal_box_in_x_y_and_at_the_top_only():
+    scenario = dataclasses.replace(TASKS["keep"].train, goal_margin=5.0, high_goal_share=0.5)
+    e = sample_episodes(scenario, 4000, torch.Generator().manual_seed(0))
+    low, high = e.goals.amin(dim=(0, 1)), e.goals.amax(dim=(0, 1))  # [3]
+    assert (low[:2] < torch.tensor(GOAL_LOW[:2]) - 4.5).all() and (low >= torch.tensor(GOAL_LOW) - 5.0).all()
+    assert (high > torch.tensor(GOAL_HIGH) + 4.5).all() and (high <= torch.tensor(GOAL_HIGH) + 5.0).all()
+    assert GOAL_LOW[2] <= low[2] < GOAL_LOW[2] + 0.5  # the goals' lowest stays where a user can drag one
+    assert torch.equal(e.positions, e.goals)
+    for margin in (-1.0, 6.0):  # 6: a goal at x = 9 would put the sphere through the domain's side
+        with pytest.raises(ValueError, match="goal_margin"):
+            sample_episodes(dataclasses.replace(scenario, goal_margin=margin), 4, torch.Generator())
+
+
 def test_crossed_share_orders_that_share_of_two_sphere_starts_crossed():
     scenario = TASKS["two_objects"].train
     drawn = sample_episodes(scenario, 2000, torch.Generator().manual_seed(0))
