@@ -214,6 +214,8 @@ def sample_episodes(
         raise ValueError(
             f"goal_margin must be >= 0 and keep every goal a sphere radius inside the domain, got {margin}"
         )
+    if margin and scenario.fixed_goals is not None:
+        raise ValueError(f"goal_margin widens the box of random goals; this scenario's goals are fixed, got {margin}")
     if scenario.fixed_goals is not None:
         if len(scenario.fixed_goals) != k:
             raise ValueError(f"scenario has {k} spheres but {len(scenario.fixed_goals)} fixed goals")

@@ -67,6 +67,8 @@ def test_goal_margin_widens_the_goal_box_in_x_y_and_at_the_top_only():
     for margin in (-1.0, 6.0):  # 6: a goal at x = 9 would put the sphere through the domain's side
         with pytest.raises(ValueError, match="goal_margin"):
             sample_episodes(dataclasses.replace(scenario, goal_margin=margin), 4, torch.Generator())
+    with pytest.raises(ValueError, match="goals are fixed"):
+        sample_episodes(dataclasses.replace(TASKS["two_objects"].train, goal_margin=5.0), 4, torch.Generator())
 
 
 def test_crossed_share_orders_that_share_of_two_sphere_starts_crossed():
