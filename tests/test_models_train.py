@@ -585,7 +585,7 @@ def test_flow_energy_counts_only_the_flow_the_emitters_built():
     for _ in range(5):
         state = world.step(state, torch.ones(2, 8, 8, dtype=world.dtype))
     built = train.flow_energy_term(state, speed)
-    assert (built > 1e-3).all() and (built < 1.0).all()  # the jets' flow, below the fastest jet's everywhere
+    assert (built > 1e-3).all() and (built < 1.0).all()  # the jets' flow, on average slower than the fastest jet
 
     plain = _shaped_loss("move")
     # weights whose term stands well above the float32 rounding of a loss in the thousands
