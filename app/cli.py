@@ -19,6 +19,7 @@ COMMANDS = {
     "record": ("app.record", "record an episode to MP4 without a browser"),
     "bench-play": ("app.bench", "benchmark the playground's step and scene rates"),
     "results": ("models.results_table", "the results table (paper, targets, ours) from results/*/metrics.json"),
+    "compare": ("models.compare", "two policies' evaluations on the same episodes, episode by episode"),
     "energy-frontier": ("models.energy_frontier", "every energy evaluation's volume cut and distance against move"),
     "train-log": ("models.training_log", "summarise a training run: cost and learning curve"),
     "bench-policy": ("models.bench", "benchmark the controller's cost at several sizes"),

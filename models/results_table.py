@@ -2,7 +2,9 @@
 
 Reads results/<task>/metrics.json (written by ``fluid-streams eval``) for every task and prints, beside the
 paper's numbers and our targets, what was measured and whether each target is met. A task not yet evaluated
-reads "not evaluated"; nothing in the table is typed in by hand but the paper's numbers and the targets.
+reads "not evaluated"; nothing in the table is typed in by hand but the paper's numbers and the targets. The
+shares of episodes that the targets judge come with their 95% (Wilson) intervals: on 100 episodes they are
+known to a few points only (``fluid-streams compare`` pairs two policies on the same episodes).
 """
 
 from __future__ import annotations
@@ -10,6 +12,7 @@ from __future__ import annotations
 import json
 import pathlib
 
+from models.compare import wilson_interval
 from models.evaluate import RESULTS_DIR
 
 PAPER = {
@@ -43,18 +46,28 @@ def read_metrics(results_dir: pathlib.Path, task: str) -> dict | None:
         raise ValueError(f"{path} is not valid JSON: {err}") from err
 
 
+def _interval(summary: dict, share: str) -> str:
+    """' (95% interval a-b%)' for a share of the summary's episodes, '' where it does not say how many."""
+    if "episodes" not in summary:  # absent from metrics written before it existed
+        return ""
+    episodes = summary["episodes"]
+    low, high = wilson_interval(round(summary[share] * episodes), episodes)
+    return f" (95% interval {100 * low:.1f}-{100 * high:.1f}%)"
+
+
 def describe(summary: dict) -> str:
     """One cell: the measured numbers of one task at one episode length."""
     final = summary["final_distance"]
     parts = [f"median {final['median']:.1f}, mean {final['mean']:.1f}, p90 {final['p90']:.1f}"]
     if "within_5_every_step" in summary:
-        parts.append(f"within 5 at every step {100 * summary['within_5_every_step']:.0f}%")
+        held = summary["within_5_every_step"]
+        parts.append(f"within 5 at every step {100 * held:.0f}%{_interval(summary, 'within_5_every_step')}")
     else:
         parts.append(f"within 5 {100 * summary['within_5_final']:.0f}%")
     if "path_excess_percent" in summary and summary["path_excess_percent"]["median"] is not None:
         parts.append(f"excess {summary['path_excess_percent']['median']:.1f}%")
     if "on_their_sides" in summary:
-        parts.append(f"both on their side {100 * summary['on_their_sides']:.0f}%")
+        parts.append(f"both on their side {100 * summary['on_their_sides']:.0f}%{_interval(summary, 'on_their_sides')}")
     if "on_its_side_by_sphere" in summary:  # absent from metrics written before it existed
         first, second = (100 * share for share in summary["on_its_side_by_sphere"])
         parts.append(f"sphere 1 / 2 on its side {first:.0f}% / {second:.0f}%")

@@ -72,3 +72,11 @@ def test_a_gated_policy_says_where_its_emitters_are_off(tmp_path):
     path = tmp_path / "energy" / "metrics.json"
     path.write_text(json.dumps({**json.loads(path.read_text()), "emitter_reach": [25.0, 50.0]}))
     assert "(45 after move_bptt240; emitters gated off beyond 50 units of the sphere)" in results_table.table(tmp_path)
+
+
+def test_judged_shares_come_with_their_interval(tmp_path):
+    _write(tmp_path, "keep", _summary(1.0, within_5_every_step=0.99, episodes=100))
+    _write(tmp_path, "two_objects", _summary(30.0, excess=5.0, on_their_sides=0.84, episodes=100))
+    text = results_table.table(tmp_path)
+    assert "within 5 at every step 99% (95% interval 94.6-99.8%)" in text
+    assert "both on their side 84% (95% interval 75.6-89.9%)" in text
