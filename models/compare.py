@@ -7,7 +7,8 @@ where they differ say which is better. This reads the evaluations' metrics.json 
 --out-dir ...``), lists the episodes each policy fails, and gives the exact McNemar test on the episodes where
 they differ: the chance of a split at least that uneven if both policies failed as often.
 
-Several evaluations per policy (other ``--seed`` sets) pool into one comparison, paired in the order given.
+Several evaluations per policy (other ``--seed`` sets) pool into one comparison, paired in the order given;
+given one policy's only, the command pools them into one share with its interval.
 Judged are the tasks whose metrics list their failed episodes: keep (within 5 units at every step) and
 two_objects (both spheres on their side).
 """
@@ -122,12 +123,22 @@ class Comparison:
         return mcnemar_exact_p(*(len(only) for only in self.only))
 
 
+def pool(evaluations: list[Evaluation]) -> tuple[str, int, frozenset]:
+    """(policy names, episodes, failed (set label, episode number) pairs) of evaluations on different sets."""
+    if not evaluations:
+        raise ValueError("give at least one evaluation")
+    labels = [evaluation.label for evaluation in evaluations]
+    if len(set(labels)) != len(labels):
+        raise ValueError(f"the same episodes are given twice ({', '.join(labels)}): pool different seeds")
+    failed = frozenset((e.label, number) for e in evaluations for number in e.failed)
+    policies = ", ".join(sorted({evaluation.policy for evaluation in evaluations}))
+    return policies, sum(evaluation.episodes for evaluation in evaluations), failed
+
+
 def compare(first: list[Evaluation], second: list[Evaluation]) -> Comparison:
     """Pool the evaluations pairwise (first[i] with second[i]); ValueError unless each pair ran the same episodes."""
-    if not first or len(first) != len(second):
-        raise ValueError(f"give as many evaluations of each policy, at least one (got {len(first)} and {len(second)})")
-    failed: tuple[set, set] = (set(), set())
-    episodes = 0
+    if len(first) != len(second):
+        raise ValueError(f"give as many evaluations of each policy (got {len(first)} and {len(second)})")
     for a, b in zip(first, second):
         differ = [
             f"{key} {a.same_episodes[key]} and {b.same_episodes[key]}"
@@ -136,14 +147,13 @@ def compare(first: list[Evaluation], second: list[Evaluation]) -> Comparison:
         ]
         if differ:
             raise ValueError(f"{a.folder} and {b.folder} did not run the same episodes: {'; '.join(differ)}")
-        for side, evaluation in enumerate((a, b)):
-            failed[side].update((evaluation.label, number) for number in evaluation.failed)
-        episodes += a.episodes
-    labels = [a.label for a in first]
-    if len(set(labels)) != len(labels):
-        raise ValueError(f"the same episodes are given twice ({', '.join(labels)}): pool different seeds")
-    policies = (", ".join(sorted({a.policy for a in first})), ", ".join(sorted({b.policy for b in second})))
-    return Comparison(policies, episodes, (frozenset(failed[0]), frozenset(failed[1])))
+    (first_policy, episodes, first_failed), (second_policy, _, second_failed) = pool(first), pool(second)
+    return Comparison((first_policy, second_policy), episodes, (first_failed, second_failed))
+
+
+def _share(name: str, held: int, episodes: int) -> str:
+    low, high = wilson_interval(held, episodes)
+    return f"  {name}: {held} succeed, {100 * held / episodes:.1f}% (95% interval {100 * low:.1f}-{100 * high:.1f}%)"
 
 
 def _listed(episodes: frozenset) -> str:
@@ -158,10 +168,7 @@ def _listed(episodes: frozenset) -> str:
 def report(comparison: Comparison) -> str:
     """The comparison as text: each policy's share with its 95% interval, the differing episodes, the p-value."""
     lines = [f"{comparison.episodes} episodes, paired"]
-    for name, held in zip(comparison.policies, comparison.held):
-        low, high = wilson_interval(held, comparison.episodes)
-        share = 100 * held / comparison.episodes
-        lines.append(f"  {name}: {held} succeed, {share:.1f}% (95% interval {100 * low:.1f}-{100 * high:.1f}%)")
+    lines += [_share(name, held, comparison.episodes) for name, held in zip(comparison.policies, comparison.held)]
     both = comparison.failed[0] & comparison.failed[1]
     lines.append(f"failed by both ({len(both)}): {_listed(both)}")
     for name, only in zip(comparison.policies, comparison.only):
@@ -171,18 +178,30 @@ def report(comparison: Comparison) -> str:
     return "\n".join(lines)
 
 
-def main(first: list[pathlib.Path], second: list[pathlib.Path], steps: int = 600) -> None:
+def report_pooled(evaluations: list[Evaluation]) -> str:
+    """One policy's evaluations pooled: its share with its 95% interval and the episodes it fails."""
+    policy, episodes, failed = pool(evaluations)
+    return "\n".join(
+        [f"{episodes} episodes", _share(policy, episodes - len(failed), episodes), f"failed: {_listed(failed)}"]
+    )
+
+
+def main(first: tuple[pathlib.Path, ...], second: tuple[pathlib.Path, ...] = (), steps: int = 600) -> None:
     """Compare two policies' evaluations on the same episodes, episode by episode.
 
     Args:
         first: evaluation folders (holding metrics.json) of the first policy, one per episode set.
-        second: the second policy's, on the same episode sets in the same order.
+        second: the second policy's, on the same episode sets in the same order; none: the first's evaluations
+            pooled, its share with its interval.
         steps: the episode length judged (an evaluation's main length, or its --long-steps).
     """
     try:
         first_evaluations = [read_evaluation(folder, steps) for folder in first]
         second_evaluations = [read_evaluation(folder, steps) for folder in second]
-        print(report(compare(first_evaluations, second_evaluations)))
+        if second_evaluations:
+            print(report(compare(first_evaluations, second_evaluations)))
+        else:
+            print(report_pooled(first_evaluations))
     except ValueError as err:
         raise SystemExit(f"compare: {err}") from err
 

@@ -76,3 +76,12 @@ def test_unreadable_evaluations_say_what_is_wrong(tmp_path, capsys):
         compare.main([tmp_path / "missing"], [move])
     compare.main([_write(tmp_path / "a", [4])], [_write(tmp_path / "b", [])])
     assert "keep: 99 succeed, 99.0% (95% interval 94.6-99.8%)" in capsys.readouterr().out
+
+
+def test_one_policy_alone_is_pooled_into_one_share(tmp_path, capsys):
+    sets = [_write(tmp_path / "s1", [4, 9], seed=1), _write(tmp_path / "s2", [4], seed=2)]
+    policy, episodes, failed = compare.pool([compare.read_evaluation(folder) for folder in sets])
+    assert (policy, episodes, failed) == ("keep", 200, {("seed 1", 4), ("seed 1", 9), ("seed 2", 4)})
+    compare.main(tuple(sets))
+    out = capsys.readouterr().out
+    assert "keep: 197 succeed, 98.5% (95% interval" in out and "failed: seed 1: 4, 9; seed 2: 4" in out
