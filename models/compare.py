@@ -8,9 +8,9 @@ where they differ say which is better. This reads the evaluations' metrics.json 
 they differ: the chance of a split at least that uneven if both policies failed as often.
 
 Several evaluations per policy (other ``--seed`` sets) pool into one comparison, paired in the order given;
-given one policy's only, the command pools them into one share with its interval.
-Judged are the tasks whose metrics list their failed episodes: keep (within 5 units at every step) and
-two_objects (both spheres on their side).
+given one policy's only, the command pools them into one share with its interval. Judged are the tasks whose
+metrics list their failed episodes: keep (within 5 units at every step) and two_objects (both spheres on their
+side).
 """
 
 from __future__ import annotations
@@ -148,6 +148,8 @@ def compare(first: list[Evaluation], second: list[Evaluation]) -> Comparison:
         if differ:
             raise ValueError(f"{a.folder} and {b.folder} did not run the same episodes: {'; '.join(differ)}")
     (first_policy, episodes, first_failed), (second_policy, _, second_failed) = pool(first), pool(second)
+    if first_policy == second_policy:  # one policy run two ways (e.g. --emitter-reach): name the sides
+        first_policy, second_policy = f"{first_policy} (first)", f"{second_policy} (second)"
     return Comparison((first_policy, second_policy), episodes, (first_failed, second_failed))
 
 

@@ -60,6 +60,14 @@ def test_evaluations_of_other_episodes_are_refused(tmp_path):
         compare.compare([first], [])
 
 
+def test_one_policy_run_two_ways_names_its_sides(tmp_path):
+    first = compare.read_evaluation(_write(tmp_path / "a", [1, 2]))
+    second = compare.read_evaluation(_write(tmp_path / "b", [2]))
+    result = compare.compare([first], [second])
+    assert result.policies == ("keep (first)", "keep (second)")
+    assert "failed by keep (first) only (1): seed 2: 1" in compare.report(result)
+
+
 def test_unreadable_evaluations_say_what_is_wrong(tmp_path, capsys):
     with pytest.raises(ValueError, match="does not exist"):
         compare.read_evaluation(tmp_path / "missing")
