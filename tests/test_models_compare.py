@@ -83,7 +83,7 @@ def test_unreadable_evaluations_say_what_is_wrong(tmp_path, capsys):
     with pytest.raises(SystemExit, match="compare: .*does not exist"):
         compare.main([tmp_path / "missing"], [move])
     compare.main([_write(tmp_path / "a", [4])], [_write(tmp_path / "b", [])])
-    assert "keep: 99 succeed, 99.0% (95% interval 94.6-99.8%)" in capsys.readouterr().out
+    assert "keep (first): 99 succeed, 99.0% (95% interval 94.6-99.8%)" in capsys.readouterr().out
 
 
 def test_one_policy_alone_is_pooled_into_one_share(tmp_path, capsys):
