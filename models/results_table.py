@@ -3,8 +3,9 @@
 Reads results/<task>/metrics.json (written by ``fluid-streams eval``) for every task and prints, beside the
 paper's numbers and our targets, what was measured and whether each target is met. A task not yet evaluated
 reads "not evaluated"; nothing in the table is typed in by hand but the paper's numbers and the targets. The
-shares of episodes that the targets judge come with their 95% (Wilson) intervals: on 100 episodes they are
-known to a few points only (``fluid-streams compare`` pairs two policies on the same episodes).
+shares of episodes held within 5 units at every step and of both spheres on their side come with their 95%
+(Wilson) intervals: on 100 episodes they are known to a few points only (``fluid-streams compare`` pairs two
+policies on the same episodes).
 """
 
 from __future__ import annotations
