@@ -66,17 +66,20 @@ def mcnemar_exact_p(only_first: int, only_second: int) -> float:
 class Evaluation:
     """One evaluation's outcome per episode, from its metrics.json.
 
-    folder: where it was read. policy: the policy's name. label: the episodes' set ("seed 2"). episodes: how many.
-    failed: the numbers of the episodes it failed (keep: left 5 units; two_objects: a sphere off its side).
-    same_episodes: the metrics.json fields that fix which episodes were run (SAME_EPISODES_KEYS), and episodes.
+    folder: where it was read. policy: the policy's name. label: the episodes' set ("seed 2"). failed: the numbers
+    of the episodes it failed (keep: left 5 units; two_objects: a sphere off its side). same_episodes: the
+    metrics.json fields that fix which episodes were run (SAME_EPISODES_KEYS), and how many ("episodes").
     """
 
     folder: pathlib.Path
     policy: str
     label: str
-    episodes: int
     failed: frozenset[int]
     same_episodes: dict
+
+    @property
+    def episodes(self) -> int:
+        return self.same_episodes["episodes"]
 
 
 def read_evaluation(folder: pathlib.Path, steps: int = 600) -> Evaluation:
@@ -98,7 +101,7 @@ def read_evaluation(folder: pathlib.Path, steps: int = 600) -> Evaluation:
         ) from err
     same = {key: result.get(key) for key in SAME_EPISODES_KEYS} | {"episodes": episodes}
     label = f"seed {result.get('seed')}"
-    return Evaluation(pathlib.Path(folder), str(result.get("policy")), label, episodes, frozenset(failed), same)
+    return Evaluation(pathlib.Path(folder), str(result.get("policy")), label, frozenset(failed), same)
 
 
 @dataclasses.dataclass(frozen=True)
