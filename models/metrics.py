@@ -20,6 +20,8 @@ GOAL_HEIGHT_EDGES = tuple(float(z) for z in range(int(GOAL_LOW[2]), int(GOAL_HIG
 # Goal regions: "edge" goals lie within EDGE_BAND of the table's side in x or y (the goals' xy range is 15-85),
 # "high" goals at or above HIGH_GOAL (the goals' z range is 15-50).
 EDGE_BAND, HIGH_GOAL = 30.0, 30.0
+# Trip lengths, start to goal (domain units), in bands: a mean final distance can hang on a few long trips.
+TRIP_EDGES = (0.0, 20.0, 40.0, 60.0, math.inf)
 
 
 def distances(positions: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
@@ -244,6 +246,37 @@ def share_by_goal_height(
     return bands
 
 
+def final_distance_by_trip_length(
+    positions: torch.Tensor, goals: torch.Tensor, edges: tuple[float, ...] = TRIP_EDGES
+) -> dict[str, dict]:
+    """One sphere: {"0-20": {"episodes": n, "mean": m, "beyond_5": s}, ...}, the final distance's mean and the
+    share of episodes ending beyond 5 units, by the straight distance from the start to the goal, one entry per
+    band [edges[i], edges[i + 1]) with at least one episode ("60+" for an open last band).
+    """
+    trip = (goals[:, 0] - positions[:, 0, 0]).norm(dim=-1)  # [B]
+    final = final_distance(positions, goals)[:, 0]  # [B]
+    bands = {}
+    for low, high in zip(edges[:-1], edges[1:]):
+        in_band = (trip >= low) & (trip < high)
+        if in_band.any():
+            name = f"{low:g}+" if math.isinf(high) else f"{low:g}-{high:g}"
+            bands[name] = {
+                "episodes": int(in_band.sum()),
+                "mean": final[in_band].double().mean().item(),
+                "beyond_5": (final[in_band] >= WITHIN).double().mean().item(),
+            }
+    return bands
+
+
+def farthest_episodes(positions: torch.Tensor, goals: torch.Tensor, ids: list[int], count: int = 10) -> list[dict]:
+    """One sphere: the `count` episodes that end farthest from their goals, farthest first, each
+    {"episode": id, "final_distance": d, "trip": start-to-goal distance}."""
+    final = final_distance(positions, goals)[:, 0].double()  # [B]
+    trip = (goals[:, 0] - positions[:, 0, 0]).norm(dim=-1).double()  # [B]
+    order = final.argsort(descending=True)[:count].tolist()
+    return [{"episode": ids[i], "final_distance": final[i].item(), "trip": trip[i].item()} for i in order]
+
+
 def share_by_goal_region(success: torch.Tensor, goals: torch.Tensor, domain_size: float = 100.0) -> dict[str, dict]:
     """success [B] bool, goals [B, 1, 3] -> {"centre, low": {"episodes": n, "share": s}, ...}.
 
@@ -361,8 +394,8 @@ def summarise(
     """All metrics for one set of episodes, as JSON-ready numbers.
 
     task_kind: "keep" (within 5 at every step; no path excess), "move" or "two_objects". episode_ids: each
-    episode's number in its seeded set (default 0, 1, ...), by which keep and two_objects list their failures,
-    so that the failures of two policies can be compared episode by episode.
+    episode's number in its seeded set (default 0, 1, ...), by which keep and two_objects list their failures
+    and move its farthest episodes, so that two policies can be compared episode by episode.
     """
     ids = list(range(positions.shape[0])) if episode_ids is None else episode_ids
     final = final_distance(positions, goals)  # [B, K]
@@ -400,6 +433,9 @@ def summarise(
         approach_excess, after_arrival = path_split_at_arrival(positions, goals)
         summary["approach_excess_percent"] = _stats(approach_excess.flatten())
         summary["path_after_arrival"] = _stats(after_arrival.flatten())
+        if one_sphere:
+            summary["final_distance_by_trip_length"] = final_distance_by_trip_length(positions, goals)
+            summary["farthest_episodes"] = farthest_episodes(positions, goals, ids)
     if task_kind == "two_objects":
         delivered = on_their_sides(positions)  # [B]
         summary["on_their_sides"] = delivered.double().mean().item()

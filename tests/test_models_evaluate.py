@@ -54,9 +54,11 @@ def test_short_metrics_are_the_prefix_of_the_long_episodes(policy_dir, tmp_path)
 
 
 def flat(summary: dict, prefix: str = "") -> dict:
-    """One level of dotted keys, so pytest.approx can compare nested metrics."""
+    """One level of dotted keys, so pytest.approx can compare nested metrics (a list's items keyed by index)."""
     out = {}
     for key, value in summary.items():
+        if isinstance(value, list) and value and isinstance(value[0], dict):
+            value = dict(enumerate(value))
         if isinstance(value, dict):
             out.update(flat(value, f"{prefix}{key}."))
         else:

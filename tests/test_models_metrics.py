@@ -132,6 +132,26 @@ def test_height_error_horizontal_distance_and_off_table():
     assert summary["off_table_final"] == 0.5 and summary["median_height_error_by_step"]["2"] == -2.0
 
 
+def test_final_distance_by_trip_length_shows_which_trips_a_mean_hangs_on():
+    goals = torch.tensor([[[50.0, 50.0, 20.0]]] * 3, dtype=torch.float64)
+    positions = goals[:, None].repeat(1, 2, 1, 1)  # B=3, T+1=2: every sphere ends at its goal...
+    positions[:, 0, 0, 0] -= torch.tensor([10.0, 50.0, 70.0])  # ...from trips of 10, 50 and 70 units
+    positions[1, 1, 0, 1] += 2.0  # but the 50-unit trip ends 2 units off
+    positions[2, 1, 0, 0] -= 30.0  # and the longest 30 units short
+    bands = metrics.final_distance_by_trip_length(positions, goals)
+    assert bands == {
+        "0-20": {"episodes": 1, "mean": 0.0, "beyond_5": 0.0},
+        "40-60": {"episodes": 1, "mean": 2.0, "beyond_5": 0.0},
+        "60+": {"episodes": 1, "mean": 30.0, "beyond_5": 1.0},
+    }
+    farthest = metrics.farthest_episodes(positions, goals, ids=[5, 6, 7], count=2)
+    assert [e["episode"] for e in farthest] == [7, 6]
+    assert farthest[0]["final_distance"] == 30.0 and farthest[0]["trip"] == 70.0
+    move = metrics.summarise(positions, goals, torch.zeros(3, 1, 8, 8, dtype=torch.float64), "move", [5, 6, 7])
+    assert move["final_distance_by_trip_length"] == bands and move["farthest_episodes"][0]["episode"] == 7
+    assert "farthest_episodes" not in metrics.summarise(positions, goals, torch.zeros(3, 1, 8, 8), "keep")
+
+
 def test_share_by_goal_height_bands_the_goals_z():
     heights = torch.tensor([15.0, 17.0, 19.9, 20.0, 49.0, 50.0], dtype=torch.float64)
     goals = torch.stack([torch.full_like(heights, 50.0), torch.full_like(heights, 50.0), heights], dim=-1)[:, None]
