@@ -246,6 +246,11 @@ def share_by_goal_height(
     return bands
 
 
+def trip_length(positions: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
+    """[B, K]: the straight distance from each sphere's start to its goal."""
+    return (goals - positions[:, 0]).norm(dim=-1)
+
+
 def final_distance_by_trip_length(
     positions: torch.Tensor, goals: torch.Tensor, edges: tuple[float, ...] = TRIP_EDGES
 ) -> dict[str, dict]:
@@ -253,8 +258,7 @@ def final_distance_by_trip_length(
     share of episodes ending beyond 5 units, by the straight distance from the start to the goal, one entry per
     band [edges[i], edges[i + 1]) with at least one episode ("60+" for an open last band).
     """
-    trip = (goals[:, 0] - positions[:, 0, 0]).norm(dim=-1)  # [B]
-    final = final_distance(positions, goals)[:, 0]  # [B]
+    trip, final = trip_length(positions, goals)[:, 0], final_distance(positions, goals)[:, 0]  # [B], [B]
     bands = {}
     for low, high in zip(edges[:-1], edges[1:]):
         in_band = (trip >= low) & (trip < high)
@@ -272,7 +276,7 @@ def farthest_episodes(positions: torch.Tensor, goals: torch.Tensor, ids: list[in
     """One sphere: the `count` episodes that end farthest from their goals, farthest first, each
     {"episode": id, "final_distance": d, "trip": start-to-goal distance}."""
     final = final_distance(positions, goals)[:, 0].double()  # [B]
-    trip = (goals[:, 0] - positions[:, 0, 0]).norm(dim=-1).double()  # [B]
+    trip = trip_length(positions, goals)[:, 0].double()  # [B]
     order = final.argsort(descending=True)[:count].tolist()
     return [{"episode": ids[i], "final_distance": final[i].item(), "trip": trip[i].item()} for i in order]
 
