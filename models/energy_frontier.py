@@ -3,7 +3,8 @@
 The energy target asks for two things at once, a volume cut >= 70% and a mean final distance <= 1.5x the move
 policy's. This reads every ``metrics.json`` of the energy task under results/ (results/energy/ and
 results/<policy>/energy/, as ``fluid-streams eval --task energy --out-dir ...`` writes them), prints each one's
-cut and distance ratio against results/move/, and plots them with the target's corner shaded, so that the
+cut and distance ratio against results/move/ (or another move evaluation, `--move`: the bars a candidate move
+policy would set), and plots them with the target's corner shaded, so that the
 trade-off the fine-tunes move along is seen at once.
 """
 
@@ -27,16 +28,18 @@ from models.results_table import (  # noqa: E402
 )
 
 
-def frontier(results_dir: pathlib.Path = RESULTS_DIR, steps: int = 600) -> list[dict]:
+def frontier(
+    results_dir: pathlib.Path = RESULTS_DIR, steps: int = 600, move_dir: pathlib.Path | None = None
+) -> list[dict]:
     """One row per energy evaluation: policy, folder, volume, mean final distance, off-table share, cut, ratio.
 
-    Sorted by volume cut. Raises ValueError without results/move/metrics.json, the reference of both ratios.
+    Sorted by volume cut. move_dir: the move evaluation both ratios are taken against (None: results/move/);
+    raises ValueError without its metrics.json.
     """
-    move = read_metrics(results_dir, "move")
+    move_dir = move_dir or results_dir / "move"
+    move = read_metrics(move_dir.parent, move_dir.name)
     if move is None or f"steps_{steps}" not in move:
-        raise ValueError(
-            f"no {steps}-step move evaluation in {results_dir / 'move'}: run `fluid-streams eval --task move` first"
-        )
+        raise ValueError(f"no {steps}-step move evaluation in {move_dir}: run `fluid-streams eval --task move` first")
     move_summary = move[f"steps_{steps}"]
     rows = []
     for path in sorted(results_dir.glob("**/metrics.json")):
@@ -107,14 +110,18 @@ def plot(rows: list[dict], path: pathlib.Path) -> None:
     plt.close(fig)
 
 
-def main(results_dir: pathlib.Path = RESULTS_DIR, out: pathlib.Path | None = None) -> None:
+def main(
+    results_dir: pathlib.Path = RESULTS_DIR, out: pathlib.Path | None = None, move: pathlib.Path | None = None
+) -> None:
     """Print every energy evaluation's cut and distance ratio against move and plot them.
 
     Args:
         results_dir: the folder of the evaluations (results/).
         out: the figure; None -> results_dir/energy_frontier.png.
+        move: the move evaluation's folder to measure against (e.g. results/move_pair_still2/move); None ->
+            results_dir/move.
     """
-    rows = frontier(results_dir)
+    rows = frontier(results_dir, move_dir=move)
     print(markdown(rows))
     figure = out or results_dir / "energy_frontier.png"
     plot(rows, figure)

@@ -37,3 +37,11 @@ def test_frontier_gathers_energy_evaluations_and_judges_the_target(tmp_path):
 
     energy_frontier.main(tmp_path)
     assert (tmp_path / "energy_frontier.png").stat().st_size > 0
+
+    # against a stiller candidate move, nearer on the mean, the shipped energy misses the distance bar
+    _write(tmp_path / "candidate" / "move", "move", volume=0.40, mean=2.0)
+    against_candidate = energy_frontier.frontier(tmp_path, move_dir=tmp_path / "candidate" / "move")
+    assert [row["met"] for row in against_candidate] == [False, False, False]
+    assert against_candidate[2]["ratio"] == pytest.approx(2.8)
+    with pytest.raises(ValueError, match="no 600-step move evaluation in .*nowhere"):
+        energy_frontier.frontier(tmp_path, move_dir=tmp_path / "nowhere")
