@@ -4,8 +4,8 @@ The energy target asks for two things at once, a volume cut >= 70% and a mean fi
 policy's. This reads every ``metrics.json`` of the energy task under results/ (results/energy/ and
 results/<policy>/energy/, as ``fluid-streams eval --task energy --out-dir ...`` writes them), prints each one's
 cut and distance ratio against results/move/ (or another move evaluation, `--move`: the bars a candidate move
-policy would set), and plots them with the target's corner shaded, so that the
-trade-off the fine-tunes move along is seen at once.
+policy would set), and plots them with the target's corner shaded, so that the trade-off the fine-tunes move
+along is seen at once.
 """
 
 from __future__ import annotations
