@@ -226,6 +226,18 @@ def on_their_sides_by_start_order(positions: torch.Tensor) -> dict[str, dict]:
     return result
 
 
+def _bands(values: torch.Tensor, edges: tuple[float, ...]) -> list[tuple[str, torch.Tensor]]:
+    """(name, [B] bool mask) per band [edges[i], edges[i + 1]) of `values` [B] holding at least one: the last band
+    includes its top edge; named "low-high", or "low+" when the top edge is infinite."""
+    bands = []
+    for i, (low, high) in enumerate(zip(edges[:-1], edges[1:])):
+        below_top = (values <= high) if i == len(edges) - 2 else (values < high)
+        in_band = (values >= low) & below_top
+        if in_band.any():
+            bands.append((f"{low:g}+" if math.isinf(high) else f"{low:g}-{high:g}", in_band))
+    return bands
+
+
 def share_by_goal_height(
     success: torch.Tensor, goals: torch.Tensor, edges: tuple[float, ...] = GOAL_HEIGHT_EDGES
 ) -> dict[str, dict]:
@@ -233,17 +245,10 @@ def share_by_goal_height(
 
     One entry per band [edges[i], edges[i + 1]) with at least one episode; the last band includes its top edge.
     """
-    heights = goals[:, 0, 2]
-    bands = {}
-    for i, (low, high) in enumerate(zip(edges[:-1], edges[1:])):
-        last = i == len(edges) - 2
-        in_band = (heights >= low) & ((heights <= high) if last else (heights < high))
-        if in_band.any():
-            bands[f"{low:g}-{high:g}"] = {
-                "episodes": int(in_band.sum()),
-                "share": success[in_band].double().mean().item(),
-            }
-    return bands
+    return {
+        name: {"episodes": int(in_band.sum()), "share": success[in_band].double().mean().item()}
+        for name, in_band in _bands(goals[:, 0, 2], edges)
+    }
 
 
 def trip_length(positions: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
@@ -256,20 +261,17 @@ def final_distance_by_trip_length(
 ) -> dict[str, dict]:
     """One sphere: {"0-20": {"episodes": n, "mean": m, "beyond_5": s}, ...}, the final distance's mean and the
     share of episodes ending beyond 5 units, by the straight distance from the start to the goal, one entry per
-    band [edges[i], edges[i + 1]) with at least one episode ("60+" for an open last band).
+    band with at least one episode (`_bands`: "60+" for the open last band).
     """
-    trip, final = trip_length(positions, goals)[:, 0], final_distance(positions, goals)[:, 0]  # [B], [B]
-    bands = {}
-    for low, high in zip(edges[:-1], edges[1:]):
-        in_band = (trip >= low) & (trip < high)
-        if in_band.any():
-            name = f"{low:g}+" if math.isinf(high) else f"{low:g}-{high:g}"
-            bands[name] = {
-                "episodes": int(in_band.sum()),
-                "mean": final[in_band].double().mean().item(),
-                "beyond_5": (final[in_band] >= WITHIN).double().mean().item(),
-            }
-    return bands
+    final = final_distance(positions, goals)[:, 0]  # [B]
+    return {
+        name: {
+            "episodes": int(in_band.sum()),
+            "mean": final[in_band].double().mean().item(),
+            "beyond_5": (final[in_band] >= WITHIN).double().mean().item(),
+        }
+        for name, in_band in _bands(trip_length(positions, goals)[:, 0], edges)
+    }
 
 
 def farthest_episodes(positions: torch.Tensor, goals: torch.Tensor, ids: list[int], count: int = 10) -> list[dict]:
