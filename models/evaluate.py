@@ -24,7 +24,7 @@ import tyro  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 import sim  # noqa: E402
-from models import metrics  # noqa: E402
+from models import metrics, summary  # noqa: E402
 from models.pretrained import load_pretrained, sim_mismatch  # noqa: E402
 from models.reach import with_emitter_reach  # noqa: E402
 from models.symmetry import SymmetrisedPolicy, task_symmetries  # noqa: E402
@@ -289,12 +289,12 @@ def main(
         "emitter_reach": [net.config.emitter_reach, net.config.emitter_reach_ramp],
         "wall_seconds": round(time.monotonic() - began, 1),
         "sim_mismatch": mismatch,
-        f"steps_{steps}": metrics.summarise(
+        f"steps_{steps}": summary.summarise(
             positions[:, : steps + 1], goals, outputs[:, :steps], spec.kind, episode_ids
         ),
     }
     if long_steps > steps:
-        result[f"steps_{long_steps}"] = metrics.summarise(positions, goals, outputs, spec.kind, episode_ids)
+        result[f"steps_{long_steps}"] = summary.summarise(positions, goals, outputs, spec.kind, episode_ids)
     out = pathlib.Path(out_dir) if out_dir else RESULTS_DIR / task
     out.mkdir(parents=True, exist_ok=True)
     (out / "metrics.json").write_text(json.dumps(result, indent=2) + "\n")
