@@ -11,7 +11,7 @@ import pytest
 import torch
 
 import sim
-from models import pretrained, train
+from models import losses, pretrained, train
 from models.controller import ControllerConfig, RecurrentConvController
 from models.ensemble import EnsemblePolicy
 from models.features import FeatureScales
@@ -217,7 +217,7 @@ def test_detached_stillness_slows_a_sphere_without_pushing_it_off_the_goal():
         positions = torch.tensor([[[53.0, 54.0, 30.0]]], dtype=torch.float64, requires_grad=True)  # 5 from the goal
         velocities = torch.tensor([[[0.03, 0.0, -0.04]]], dtype=torch.float64, requires_grad=True)
         cfg = train.TrainConfig(stillness=1.0, stillness_norm="absolute", stillness_detach=detach)  # radius 10
-        term = train.stillness_term(positions, velocities, goals, cfg)
+        term = losses.stillness_term(positions, velocities, goals, cfg)
         assert term.item() == pytest.approx(0.5 * 0.05)  # nearness 1 - 5/10 times the speed
         position_grad, velocity_grad = torch.autograd.grad(term.sum(), (positions, velocities), allow_unused=True)
         unused = position_grad is None  # detached, the positions are not in the graph at all
@@ -245,10 +245,10 @@ def test_kick_changes_the_window_seeded():
 def test_side_goal_error_counts_only_the_way_left_to_each_spheres_side():
     goals = torch.tensor([[[-10.0, 50.0, 20.0], [110.0, 50.0, 20.0]]]).expand(2, 2, 3)
     positions = torch.tensor([[[5.0, 0.0, 90.0], [95.0, 99.0, 10.0]], [[30.0, 50.0, 20.0], [60.0, 50.0, 20.0]]])
-    side = train.squared_goal_error(positions, goals, train.TrainConfig(goal_error="side", side_margin=5.0))
+    side = losses.squared_goal_error(positions, goals, train.TrainConfig(goal_error="side", side_margin=5.0))
     # past the lines at x = 10 and 90 nothing counts, whatever the height; short of them only x does
     assert side.tolist() == [[0.0, 0.0], [400.0, 900.0]]
-    distance = train.squared_goal_error(positions, goals, train.TrainConfig())
+    distance = losses.squared_goal_error(positions, goals, train.TrainConfig())
     assert distance[1].tolist() == [40.0**2, 50.0**2]
     assert _shaped_loss("two_objects", goal_error="side") < _shaped_loss("two_objects")
     with pytest.raises(ValueError, match="goal_error 'side' needs the two_objects task"):
@@ -260,13 +260,13 @@ def test_side_goal_error_counts_only_the_way_left_to_each_spheres_side():
 def test_absolute_distance_norm_pulls_as_hard_near_the_goal_as_far_from_it():
     goals = torch.zeros(1, 2, 3)
     positions = torch.tensor([[[3.0, 4.0, 0.0], [0.0, 0.0, 0.0]]], requires_grad=True)
-    absolute = train.goal_error_term(positions, goals, train.TrainConfig(distance_norm="absolute"))
-    assert absolute[0, 0].item() == pytest.approx(5.0, abs=train.DISTANCE_SMOOTHING)
+    absolute = losses.goal_error_term(positions, goals, train.TrainConfig(distance_norm="absolute"))
+    assert absolute[0, 0].item() == pytest.approx(5.0, abs=losses.DISTANCE_SMOOTHING)
     assert absolute[0, 1].item() == 0.0
     (gradient,) = torch.autograd.grad(absolute.sum(), positions)
     assert gradient[0, 0].norm().item() == pytest.approx(1.0, rel=1e-3)  # the square's would be 10
     assert gradient[0, 1].tolist() == [0.0, 0.0, 0.0]  # finite at the goal itself
-    assert train.goal_error_term(positions, goals, train.TrainConfig())[0, 0].item() == pytest.approx(25.0)
+    assert losses.goal_error_term(positions, goals, train.TrainConfig())[0, 0].item() == pytest.approx(25.0)
     # move starts tens of units from its goal, where the norm is far below the square
     assert _shaped_loss("move", distance_norm="absolute") < _shaped_loss("move") / 5
     with pytest.raises(ValueError, match="distance_norm must be 'squared' or 'absolute'"):
@@ -545,7 +545,7 @@ def test_passing_asks_a_crossed_pair_to_step_aside_not_back():
 
     def term(sphere_1, sphere_2):
         positions = torch.tensor([[sphere_1, sphere_2]], dtype=torch.float64, requires_grad=True)
-        value = train.passing_term(positions, goals, 10.0, cfg)
+        value = losses.passing_term(positions, goals, 10.0, cfg)
         return value.item(), torch.autograd.grad(value.sum(), positions)[0][0]
 
     # head-on: sphere 1 (bound left) stands right of sphere 2, 5 units apart in y
@@ -581,10 +581,10 @@ def test_flow_energy_counts_only_the_flow_the_emitters_built():
     wind = torch.tensor([[0.8, -0.4], [0.0, 0.0]], dtype=world.dtype)
     state = world.reset(positions=torch.full((2, 1, 3), 50.0, dtype=world.dtype), wind=wind)
     speed = world.cfg.max_emitter_speed
-    assert train.flow_energy_term(state, speed).abs().max() < 1e-12  # at rest, or moving with the wind only
+    assert losses.flow_energy_term(state, speed).abs().max() < 1e-12  # at rest, or moving with the wind only
     for _ in range(5):
         state = world.step(state, torch.ones(2, 8, 8, dtype=world.dtype))
-    built = train.flow_energy_term(state, speed)
+    built = losses.flow_energy_term(state, speed)
     assert (built > 1e-3).all() and (built < 1.0).all()  # the jets' flow, on average slower than the fastest jet
 
     plain = _shaped_loss("move")

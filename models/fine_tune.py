@@ -1,0 +1,84 @@
+"""Fine-tuning: what a run started from a pretrained policy (--init-from) carries over, and the ensemble a run
+trains a member of (--alongside) and exports."""
+
+from __future__ import annotations
+
+import dataclasses
+import pathlib
+
+import torch
+
+from models import pretrained
+from models.controller import ControllerConfig, RecurrentConvController
+from models.ensemble import EnsemblePolicy
+from models.symmetry import SymmetrisedPolicy
+
+# Feature scales a fine-tune may change from its --init-from policy: the maps keep their meaning and shape,
+# only their size changes (a larger velocity_horizon amplifies the velocity maps, say).
+OBSERVATION_GAINS = (
+    "length_scale",
+    "speed_scale",
+    "velocity_horizon",
+    "error_scale",
+    "error_speed_scale",
+    "error_average_scale",
+)
+# Controller fields no weight depends on, which a fine-tune may change as well.
+WEIGHTLESS_FIELDS = ("dropout", "emitter_reach", "emitter_reach_ramp")
+
+
+def with_changeable_fields(source: ControllerConfig, target: ControllerConfig) -> ControllerConfig:
+    """source's config with target's OBSERVATION_GAINS and WEIGHTLESS_FIELDS: equal to target when the weights
+    carry over."""
+    gains = {name: getattr(target.scales, name) for name in OBSERVATION_GAINS}
+    weightless = {name: getattr(target, name) for name in WEIGHTLESS_FIELDS}
+    return dataclasses.replace(source, scales=dataclasses.replace(source.scales, **gains), **weightless)
+
+
+def ensemble_alongside(name: str, trained: torch.nn.Module, device) -> EnsemblePolicy:
+    """The ensemble of the frozen pretrained policy (or an ensemble's members) `name` and the trained policy, last."""
+    partner = pretrained.load_pretrained(name, device=device)
+    partner.requires_grad_(False)  # stays in eval mode too: no dropout in the frozen members
+    members = list(partner.members) if isinstance(partner, EnsemblePolicy) else [partner]
+    try:
+        ensemble = EnsemblePolicy([*members, trained])
+    except ValueError as err:
+        raise ValueError(f"--alongside {name}: {err}") from err
+    ensemble.partner_names = partner.training_info.get("ensemble_of") or [name]
+    return ensemble
+
+
+def export_policy(shipped: torch.nn.Module, directory: pathlib.Path, training: dict) -> None:
+    """Save the trained policy with `training` as its record; trained alongside others, the whole ensemble."""
+    if not isinstance(shipped, EnsemblePolicy):
+        pretrained.save_policy(shipped, directory, training)
+        return
+    trained = shipped.members[-1]
+    trained.training_info = training
+    member = f"{directory.name}/member_{len(shipped.members) - 1}"
+    names = [*shipped.partner_names, f"a policy trained alongside them ({member})"]
+    pretrained.save_policy(shipped, directory, {"ensemble_of": names, "sim": training["sim"]})
+
+
+def start_from(policy: RecurrentConvController, init_from: str, controller: ControllerConfig) -> None:
+    """Give `policy` (config `controller`) the weights of the pretrained policy `init_from`, a symmetrised one's
+    shared weights: its config may differ only in the OBSERVATION_GAINS and WEIGHTLESS_FIELDS, a greater depth and
+    memories switched on (RecurrentConvController.take_over starts those from the source's outputs)."""
+    source = pretrained.load_controller(init_from)
+    if isinstance(source, SymmetrisedPolicy):  # fine-tune the weights its averaged copies share
+        source = source.policy
+    grown = dataclasses.replace(
+        source.config,
+        depth=max(source.config.depth, controller.depth),
+        error_maps=source.config.error_maps or controller.error_maps,
+        output_traces=source.config.output_traces or controller.output_traces,
+        error_averages=source.config.error_averages or controller.error_averages,
+    )
+    if with_changeable_fields(grown, controller) != controller:
+        changeable = ", ".join(OBSERVATION_GAINS + WEIGHTLESS_FIELDS)
+        raise ValueError(
+            f"--init-from {init_from}: its controller config {source.config} differs from "
+            f"this run's {controller} (only {changeable} may differ, depth may grow and the error maps, "
+            "output traces and error averages may be switched on)"
+        )
+    policy.take_over(source)
