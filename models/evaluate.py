@@ -62,6 +62,8 @@ def rollout(
     calm_step: int | None = None,
     forget_step: int | None = None,
     freeze_step: int | None = None,
+    pause_step: int | None = None,
+    pause_steps: int = 0,
 ):
     """Run B episodes for `steps` steps. Returns positions [B, T+1, K, 3] and outputs [B, T, G, G].
 
@@ -70,7 +72,9 @@ def rollout(
     the policy's hidden state is reset to its initial value. Both are diagnostics: does a failure lie in the
     fluid the policy cannot see, or in what the policy remembers? freeze_step: from this step on the emitters
     keep the outputs of the step before, the policy no longer consulted (a diagnostic: does a held sphere stay
-    where it is in a flow that no longer answers it?).
+    where it is in a flow that no longer answers it?). pause_step: from this step on, for pause_steps steps, every
+    emitter is off, the policy still consulted (a diagnostic: can outputs alone let the fluid come to rest, as
+    calm_step sets it?).
     """
     goals = episodes.goals.to(world.device, world.dtype)
     state = start_state(world, episodes)
@@ -85,6 +89,8 @@ def rollout(
             h = policy.initial_hidden(world.batch_size)
         if freeze_step is None or step < freeze_step:
             u, h = policy(state.positions, state.velocities, goals, h)
+            if pause_step is not None and pause_step <= step < pause_step + pause_steps:
+                u = torch.zeros_like(u)
         state = world.step(state, u)
         positions.append(state.positions)
         outputs.append(u)
@@ -179,6 +185,8 @@ def main(
     calm_step: int | None = None,
     forget_step: int | None = None,
     freeze_step: int | None = None,
+    pause_step: int | None = None,
+    pause_steps: int = 60,
 ) -> dict:
     """Evaluate a policy on a task and write results/<task>/metrics.json and figures.
 
@@ -210,15 +218,20 @@ def main(
             does it fail because of what it remembers?); None: never.
         freeze_step: from this step on every emitter keeps its output of the step before (a diagnostic: does
             a held sphere hover on without feedback?); None: never.
+        pause_step: from this step on, for `pause_steps` steps, every emitter is off while the policy runs on (a
+            diagnostic: does a pause let the flow die down as calm_step sets it at rest?); None: never.
+        pause_steps: the pause's length in steps.
     """
     spec = get_task(task)
     if not push_speed >= 0:
         raise ValueError(f"push_speed must be >= 0, got {push_speed}")
     if push_speed > 0 and not 0 <= push_step < max(steps, long_steps):
         raise ValueError(f"push_step must be in [0, {max(steps, long_steps)}), got {push_step}")
-    for name, value in (("calm_step", calm_step), ("forget_step", forget_step)):
+    for name, value in (("calm_step", calm_step), ("forget_step", forget_step), ("pause_step", pause_step)):
         if value is not None and not 0 <= value < max(steps, long_steps):
             raise ValueError(f"{name} must be in [0, {max(steps, long_steps)}) or None, got {value}")
+    if pause_step is not None and not pause_steps >= 1:
+        raise ValueError(f"pause_steps must be >= 1, got {pause_steps}")
     if freeze_step is not None and not 1 <= freeze_step < max(steps, long_steps):
         # the emitters keep the outputs of the step before, so the policy must have chosen some
         raise ValueError(f"freeze_step must be in [1, {max(steps, long_steps)}) or None, got {freeze_step}")
@@ -268,6 +281,8 @@ def main(
             calm_step=calm_step,
             forget_step=forget_step,
             freeze_step=freeze_step,
+            pause_step=pause_step,
+            pause_steps=pause_steps,
         )
         positions.append(p)
         outputs.append(u)
@@ -286,6 +301,7 @@ def main(
         "calm_step": calm_step,
         "forget_step": forget_step,
         "freeze_step": freeze_step,
+        "pause": {"step": pause_step, "steps": pause_steps} if pause_step is not None else None,
         "emitter_reach": [net.config.emitter_reach, net.config.emitter_reach_ramp],
         "wall_seconds": round(time.monotonic() - began, 1),
         "sim_mismatch": mismatch,

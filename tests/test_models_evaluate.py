@@ -135,7 +135,7 @@ def test_a_push_changes_the_episodes_only_from_its_step(policy_dir, tmp_path):
         run(policy_dir, tmp_path / "bad", long_steps=0, push_speed=-1.0)
 
 
-def test_calming_resetting_or_freezing_changes_the_episodes_only_from_its_step(policy_dir, tmp_path):
+def test_calming_resetting_freezing_or_pausing_changes_the_episodes_only_from_its_step(policy_dir, tmp_path):
     policy = models.load_pretrained(policy_dir)
     drawn = sample_episodes(get_task("move").eval, 3, torch.Generator().manual_seed(2))
     world = sim.World(sim.SimConfig(resolution=8, smoke=False), batch_size=3)
@@ -161,6 +161,12 @@ def test_calming_resetting_or_freezing_changes_the_episodes_only_from_its_step(p
     assert torch.equal(frozen_outputs[:, 6:], frozen_outputs[:, 5:6].expand(-1, 6, -1, -1))
     assert not torch.allclose(frozen_outputs[:, 6:], plain_outputs[:, 6:])
 
+    paused, paused_outputs = evaluate.rollout(policy, world, drawn, 12, pause_step=4, pause_steps=3)
+    torch.testing.assert_close(paused[:, :5], plain[:, :5])
+    assert paused_outputs[:, 4:7].abs().max() == 0 and torch.equal(paused_outputs[:, :4], plain_outputs[:, :4])
+    assert paused_outputs[:, 7:].abs().max() > 0  # the policy drives again, from where the pause left the spheres
+    assert not torch.allclose(paused[:, 7:], plain[:, 7:])
+
     result = run(policy_dir, tmp_path / "calm", long_steps=0, calm_step=5, forget_step=7)
     assert result["calm_step"] == 5 and result["forget_step"] == 7
     for name in ("calm_step", "forget_step"):
@@ -170,3 +176,11 @@ def test_calming_resetting_or_freezing_changes_the_episodes_only_from_its_step(p
     for step in (0, 10):
         with pytest.raises(ValueError, match="freeze_step must be in"):
             run(policy_dir, tmp_path / "bad_freeze", long_steps=0, freeze_step=step)
+    assert run(policy_dir, tmp_path / "paused", long_steps=0, pause_step=3, pause_steps=2)["pause"] == {
+        "step": 3,
+        "steps": 2,
+    }
+    with pytest.raises(ValueError, match="pause_step must be in"):
+        run(policy_dir, tmp_path / "late_pause", long_steps=0, pause_step=10)
+    with pytest.raises(ValueError, match="pause_steps must be >= 1"):
+        run(policy_dir, tmp_path / "no_pause", long_steps=0, pause_step=3, pause_steps=0)
