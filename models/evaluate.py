@@ -63,7 +63,7 @@ def rollout(
     forget_step: int | None = None,
     freeze_step: int | None = None,
     pause_step: int | None = None,
-    pause_steps: int = 0,
+    pause_steps: int = 60,
 ):
     """Run B episodes for `steps` steps. Returns positions [B, T+1, K, 3] and outputs [B, T, G, G].
 

@@ -1,11 +1,12 @@
 """The terms of a training episode's loss (paper, eq. (loss), and the shaping terms this project adds).
 
-models.train (`_episode_loss`) sums them over the backpropagated window of N steps of every episode; the terms
-with more to them than a line (the goal error, stillness, passing, flow energy) are functions here:
+models.train (`_episode_loss`) computes, over the backpropagated window of N steps of every episode,
 
     L = |x_N - g|^2 + alpha * sum_k |x_k - g|^2 + beta * sum_k |u_k|^2,   alpha = w / N, w = 1,
 
-summed over spheres, averaged over the batch, k running over the backpropagated window of N steps.
+summed over spheres and averaged over the batch, plus the shaping terms that the flags below add. The terms with
+more to them than a line (the goal error, stillness, passing, flow energy) are functions here; the rest are
+written out in `_episode_loss`.
 `--distance-norm absolute` replaces |x - g|^2 in both distance terms by |x - g| (not in the paper; smoothed by
 DISTANCE_SMOOTHING units at the goal so that its gradient stays finite): the square's gradient fades with the
 error, so against an approach of tens of units a held sphere's wandering by a unit or two costs next to nothing,
@@ -44,7 +45,7 @@ built under it, and the goal error's pull on z, 2 (z - g_z), is outweighed by it
 the sphere is already high.
 `--flow-energy F` adds (F / N) * sum_k flow_energy_term (not in the paper; 0 by default): the mean square of the
 fluid's velocity less the wind's over the domain, in units of the fastest jet's. With its fluid set at rest
-mid-episode the shipped two_objects brings both spheres to their side in 96% of the episodes, not 84% (README,
+mid-episode the shipped two_objects brings both spheres to their side in 95% of the episodes, not 86% (README,
 Results): the flow built by the episode's first part, which the policy cannot see, holds the sphere left behind.
 The emission penalty charges a jet while it blows; this term charges the flow it leaves for as long as it lasts.
 `--goal-error side` (two objects only; not in the paper) replaces |x_k - g|^2 in both distance terms by the

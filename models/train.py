@@ -9,9 +9,10 @@ eq. (loss) through the last `backprop_steps` (truncated BPTT):
 
     L = |x_N - g|^2 + alpha * sum_k |x_k - g|^2 + beta * sum_k |u_k|^2,   alpha = w / N, w = 1,
 
-summed over spheres, averaged over the batch, k running over the backpropagated window of N steps; that term and
-the shaping terms that the flags below add (`--distance-norm`, `--path-weight`, `--energy-norm`, `--smoothness`,
-`--excursion`, `--stillness`, `--passing`, `--ceiling`, `--flow-energy`, `--goal-error`) are in models.losses.
+summed over spheres, averaged over the batch, k running over the backpropagated window of N steps. That loss and
+the shaping terms of `--distance-norm`, `--path-weight`, `--energy-norm`, `--smoothness`, `--excursion`,
+`--stillness`, `--passing`, `--ceiling`, `--flow-energy` and `--goal-error` are described in models.losses; the
+flags below change the episodes and how the run trains.
 `--head-on-share S` moves sphere 2 of a share S of the training starts level with sphere 1 in y (models.tasks),
 for more of those crossings.
 `--goal-margin m` draws the training goals from the goal box widened by m units in x, y and at the top (not in
