@@ -1,8 +1,14 @@
-"""Small scenes shared by the simulator tests."""
+"""Small scenes shared by the simulator tests, and the tiny training settings shared by the training tests."""
 
 import torch
 
 import sim
+from models import train
+from models.controller import ControllerConfig, RecurrentConvController
+from models.tasks import get_task
+
+# A training run small enough for a test: 8^3, episodes of 12-20 steps, no pretrained start.
+TINY = dict(resolution=8, min_steps=12, max_steps=20, backprop_steps=12, batch_size=2, progress=False, init_from=None)
 
 
 def world(resolution=16, batch_size=1, num_spheres=1, dtype=torch.float32, **overrides):
@@ -33,3 +39,15 @@ def run(w, state, outputs, steps):
 
 
 UNDER_CENTRE = [(3, 3), (3, 4), (4, 3), (4, 4)]
+
+
+def shaped_loss(task: str, **shaping) -> float:
+    """One seeded episode's loss under a fixed random policy at 8^3, with the given TrainConfig shaping terms."""
+    torch.manual_seed(0)
+    spheres = get_task(task).eval.num_spheres
+    policy = RecurrentConvController(ControllerConfig(num_spheres=spheres)).eval()
+    world = sim.World(sim.SimConfig(resolution=8, smoke=False), batch_size=2, num_spheres=spheres)
+    cfg = train.TrainConfig(**{**TINY, **shaping})
+    generator = torch.Generator().manual_seed(5)
+    with torch.no_grad():
+        return train._episode_loss(policy, world, get_task(task).eval, cfg, 0.001, generator, "cpu")[0].item()
