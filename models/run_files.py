@@ -18,6 +18,8 @@ from models.train_config import RESUME_OVERRIDES, TrainConfig
 def save_checkpoint(
     path: pathlib.Path, policy, optimizer, iteration: int, cfg: TrainConfig, task: str, sim_cfg: sim.SimConfig
 ):
+    """Write the run's state after `iteration` iterations to `path`, through a temporary file so that an
+    interrupted write leaves the last checkpoint whole."""
     data = {
         "policy": policy.state_dict(),
         "optimizer": optimizer.state_dict(),
@@ -32,6 +34,7 @@ def save_checkpoint(
 
 
 def load_checkpoint(path: pathlib.Path) -> dict:
+    """The checkpoint at `path` (weights_only), its configs parsed; ValueError saying what is wrong otherwise."""
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
         for key in ("policy", "optimizer", "iteration", "task", "train_config", "sim_config"):
@@ -79,6 +82,7 @@ def open_training_log(run_dir: pathlib.Path, start_iteration: int):
 
 
 def tensorboard_writer(run_dir: pathlib.Path):
+    """A TensorBoard writer into run_dir/tensorboard, or None when tensorboard is not installed."""
     try:
         from torch.utils.tensorboard import SummaryWriter
     except ImportError:  # tensorboard is optional
