@@ -20,16 +20,16 @@ import numpy as np
 import torch
 
 import sim
-from models.tasks import get_task
+from models import tasks
 
 TASKS = ("keep", "move", "two_objects")
-SPHERES_PER_TASK = {"keep": 1, "move": 1, "two_objects": 2}
-DEFAULT_POLICY = {task: get_task(task).policy for task in TASKS}  # the policy each task preset names
+SPHERES_PER_TASK = {task: tasks.get_task(task).eval.num_spheres for task in TASKS}
+DEFAULT_POLICY = {task: tasks.get_task(task).policy for task in TASKS}  # the policy each task preset names
 # Where a user may put a goal (the region the policies are trained on); the scene's gizmos clamp to it.
-GOAL_LOW = np.array([15.0, 15.0, 15.0])
-GOAL_HIGH = np.array([85.0, 85.0, 50.0])
+GOAL_LOW = np.array(tasks.GOAL_LOW)
+GOAL_HIGH = np.array(tasks.GOAL_HIGH)
 # The paper's two-object task: push sphere 1 out on the left, sphere 2 out on the right.
-TWO_OBJECT_GOALS = np.array([[-10.0, 50.0, 20.0], [110.0, 50.0, 20.0]])
+TWO_OBJECT_GOALS = np.array(tasks.TWO_GOALS)
 HISTORY_STEPS = 300  # trail length and plot window [steps]: 10 s at the default 30 steps/s
 MAX_STEPS_PER_SECOND = 240.0
 CATCH_UP_STEPS = 3  # a slow step may be made up by up to this many steps back to back, keeping the mean rate
