@@ -77,11 +77,11 @@ class PlaygroundGui:
             self.gui_slice_field = gui.add_dropdown("Shows", slices.FIELDS, initial_value=settings.field)
             self.gui_vertical_on = gui.add_checkbox("Vertical (x-z)", initial_value=settings.vertical_visible)
             self.gui_vertical_y = gui.add_slider(
-                "at y", min=0.0, max=100.0, step=1.0, initial_value=settings.vertical_y
+                "at y", min=0.0, max=runner.cfg.domain_size, step=1.0, initial_value=settings.vertical_y
             )
             self.gui_horizontal_on = gui.add_checkbox("Horizontal (x-y)", initial_value=settings.horizontal_visible)
             self.gui_horizontal_z = gui.add_slider(
-                "at z", min=0.0, max=100.0, step=1.0, initial_value=settings.horizontal_z
+                "at z", min=0.0, max=runner.cfg.domain_size, step=1.0, initial_value=settings.horizontal_z
             )
         self._plot_folder = gui.add_folder("Plots")
         self.gui_distance_plot = self.gui_output_plot = None
