@@ -96,15 +96,12 @@ class TrainConfig:
             raise ValueError("need 1 <= backprop_steps <= min_steps <= max_steps")
         if self.goal_error not in ("distance", "side"):
             raise ValueError(f"goal_error must be 'distance' or 'side', got '{self.goal_error}'")
-        if not self.side_margin >= 0:
-            raise ValueError(f"side_margin must be >= 0, got {self.side_margin}")
-        if not self.path_weight >= 0:
-            raise ValueError(f"path_weight must be >= 0, got {self.path_weight}")
+        for weight in ("side_margin", "path_weight", "smoothness", "ceiling", "flow_energy", "kick_speed"):
+            if not getattr(self, weight) >= 0:  # `not >=` also refuses NaN
+                raise ValueError(f"{weight} must be >= 0, got {getattr(self, weight)}")
         for norm in ("energy_norm", "stillness_norm", "distance_norm"):
             if getattr(self, norm) not in ("squared", "absolute"):
                 raise ValueError(f"{norm} must be 'squared' or 'absolute', got '{getattr(self, norm)}'")
-        if not self.smoothness >= 0:
-            raise ValueError(f"smoothness must be >= 0, got {self.smoothness}")
         if not (self.excursion >= 0 and self.excursion_radius >= 0):
             raise ValueError(
                 f"excursion and excursion_radius must be >= 0, got {self.excursion}, {self.excursion_radius}"
@@ -113,17 +110,11 @@ class TrainConfig:
             raise ValueError(
                 f"need stillness >= 0 and stillness_radius > 0, got {self.stillness}, {self.stillness_radius}"
             )
-        if not self.ceiling >= 0:
-            raise ValueError(f"ceiling must be >= 0, got {self.ceiling}")
-        if not self.flow_energy >= 0:
-            raise ValueError(f"flow_energy must be >= 0, got {self.flow_energy}")
         if not (self.passing >= 0 and self.passing_width > 0):
             raise ValueError(f"need passing >= 0 and passing_width > 0, got {self.passing}, {self.passing_width}")
         for scale in LAYER_LR_SCALES.values():
             if not getattr(self, scale) > 0:
                 raise ValueError(f"{scale} must be > 0, got {getattr(self, scale)}")
-        if not self.kick_speed >= 0:
-            raise ValueError(f"kick_speed must be >= 0, got {self.kick_speed}")
         if not 0.0 <= self.pool_share <= 1.0:
             raise ValueError(f"pool_share must be in [0, 1], got {self.pool_share}")
         if self.episodes not in ("train", "eval"):
