@@ -17,16 +17,10 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
 
+from app.goals import GOAL_HIGH, GOAL_LOW
+from app.policies import TASKS, PolicyNotFoundError, available_policies
 from app.recording import MEDIA_TYPES, Recorder, RecordingError, RecordingInfo, RecordingStore
-from app.world_runner import (
-    GOAL_HIGH,
-    GOAL_LOW,
-    MAX_STEPS_PER_SECOND,
-    TASKS,
-    PolicyNotFoundError,
-    WorldRunner,
-    available_policies,
-)
+from app.world_runner import MAX_STEPS_PER_SECOND, WorldRunner
 
 STATIC_DIR = pathlib.Path(__file__).resolve().parent.parent / "static"
 

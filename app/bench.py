@@ -205,7 +205,7 @@ def main(
     torch.set_num_threads(threads)
 
     from app.play import Playground, PlaygroundConfig
-    from app.world_runner import DEFAULT_POLICY
+    from app.policies import DEFAULT_POLICY
 
     load_policy = None
     if untrained:

@@ -17,7 +17,7 @@ from PIL import Image, ImageDraw, ImageFont
 import sim
 from app import slices
 from app.scene import EMITTER_COLORMAP, sphere_color
-from app.world_runner import Snapshot
+from app.snapshot import Snapshot
 
 PANEL = 480  # each view is PANEL x PANEL pixels; the frame is (2 PANEL) x PANEL, a multiple of 16 for H.264
 PLOT = 380  # side of the plotted domain square in a panel [pixels]

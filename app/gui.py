@@ -15,9 +15,10 @@ import viser
 import viser.uplot
 
 from app import slices
+from app.policies import TASKS, available_policies
 from app.recording import Recorder, RecordingError
 from app.scene import PlaygroundScene, SceneLoop, sphere_color
-from app.world_runner import TASKS, WorldRunner, available_policies
+from app.world_runner import WorldRunner
 
 PLOT_PERIOD = 0.2  # seconds between plot updates
 STATUS_PERIOD = 0.25  # seconds between status and control refreshes

@@ -20,9 +20,10 @@ import viser
 import sim
 from app.api import create_app
 from app.gui import PlaygroundGui
+from app.policies import DEFAULT_POLICY, PolicyLoader
 from app.recording import Recorder, RecordingStore
 from app.scene import PlaygroundScene, SceneLoop
-from app.world_runner import DEFAULT_POLICY, PolicyLoader, WorldRunner
+from app.world_runner import WorldRunner
 
 
 @dataclasses.dataclass(frozen=True)

@@ -17,8 +17,9 @@ from tqdm import tqdm
 
 import sim
 from app.frames import FrameRenderer, frame_from_snapshot
+from app.policies import DEFAULT_POLICY
 from app.recording import FPS, EpisodeWriter
-from app.world_runner import DEFAULT_POLICY, HISTORY_STEPS, WorldRunner
+from app.world_runner import HISTORY_STEPS, WorldRunner
 
 
 def record_episode(

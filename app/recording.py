@@ -20,7 +20,8 @@ import imageio_ffmpeg
 import numpy as np
 
 from app.frames import FrameData, FrameRenderer, frame_from_snapshot
-from app.world_runner import HISTORY_STEPS, Snapshot, WorldRunner
+from app.snapshot import Snapshot
+from app.world_runner import HISTORY_STEPS, WorldRunner
 
 NAME_PATTERN = re.compile(r"episode-\d{8}-\d{6}-\d{2}")
 FILE_PATTERN = re.compile(rf"({NAME_PATTERN.pattern})\.(mp4|viser|html)")

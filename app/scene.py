@@ -17,7 +17,9 @@ import trimesh
 import viser
 
 from app import slices
-from app.world_runner import GOAL_HIGH, GOAL_LOW, Snapshot, WorldRunner, clamp_goal
+from app.goals import GOAL_HIGH, GOAL_LOW, clamp_goal
+from app.snapshot import Snapshot
+from app.world_runner import WorldRunner
 
 SPHERE_COLORS = ((255, 140, 40), (60, 160, 255), (120, 220, 90), (230, 80, 200))
 EMITTER_COLORMAP = "plasma"

@@ -14,124 +14,25 @@ import math
 import threading
 import time
 from collections.abc import Callable
-from typing import Any, Protocol
 
 import numpy as np
 import torch
 
 import sim
-from models import tasks
+from app.goals import GOAL_HIGH, GOAL_LOW, TWO_OBJECT_GOALS, validate_goals
+from app.policies import (
+    DEFAULT_POLICY,
+    SPHERES_PER_TASK,
+    TASKS,
+    Policy,
+    PolicyLoader,
+    load_pretrained_policy,
+)
+from app.snapshot import History, Snapshot
 
-TASKS = ("keep", "move", "two_objects")
-SPHERES_PER_TASK = {task: tasks.get_task(task).eval.num_spheres for task in TASKS}
-DEFAULT_POLICY = {task: tasks.get_task(task).policy for task in TASKS}  # the policy each task preset names
-# Where a user may put a goal (the region the policies are trained on); the scene's gizmos clamp to it.
-GOAL_LOW = np.array(tasks.GOAL_LOW)
-GOAL_HIGH = np.array(tasks.GOAL_HIGH)
-# The paper's two-object task: push sphere 1 out on the left, sphere 2 out on the right.
-TWO_OBJECT_GOALS = np.array(tasks.TWO_GOALS)
 HISTORY_STEPS = 300  # trail length and plot window [steps]: 10 s at the default 30 steps/s
 MAX_STEPS_PER_SECOND = 240.0
 CATCH_UP_STEPS = 3  # a slow step may be made up by up to this many steps back to back, keeping the mean rate
-
-
-class Policy(Protocol):
-    """The controller API of models/ (see models.RecurrentConvController)."""
-
-    def initial_hidden(self, batch_size: int) -> torch.Tensor: ...
-
-    def __call__(self, positions, velocities, goals, hidden) -> tuple[torch.Tensor, torch.Tensor]: ...
-
-
-PolicyLoader = Callable[[str], Policy]
-
-
-class PolicyNotFoundError(ValueError):
-    """The requested pretrained policy is not shipped (yet)."""
-
-
-def available_policies() -> list[str]:
-    """Names of the pretrained policies under models/pretrained/."""
-    from models import pretrained
-
-    return pretrained.available()
-
-
-def load_pretrained_policy(name: str, device: str = "cpu") -> Policy:
-    """A shipped policy by name only (never a path from a request); a clear error when it is missing."""
-    import models
-    from models import pretrained
-
-    names = pretrained.available()
-    if name not in names:
-        raise PolicyNotFoundError(
-            f"no pretrained policy '{name}' in {pretrained.PRETRAINED_DIR} (available: {names or 'none'}); "
-            f"train one with `fluid-streams train --task {name}` or pick an available one"
-        )
-    return models.load_pretrained(name, device=device)
-
-
-@dataclasses.dataclass(frozen=True)
-class Snapshot:
-    """One consistent instant of the shared world, as numpy copies (K spheres, G x G emitters)."""
-
-    step: int  # steps since the last reset
-    task: str
-    policy: str
-    positions: np.ndarray  # [K, 3] sphere centres [units]
-    velocities: np.ndarray  # [K, 3] [units / time]
-    goals: np.ndarray  # [K, 3] [units]
-    wind: np.ndarray  # [2] side wind (x, y) [units / time]
-    outputs: np.ndarray  # [G, G] emitter outputs applied in the last step, in [0, 1]
-    paused: bool
-    target_steps_per_second: float
-    steps_per_second: float  # measured over the last ~2 s of wall time (0 while paused)
-    ms_per_step: float  # mean compute time of policy + sim step over the last steps [ms]
-    error: str | None  # why the world stopped itself (e.g. the sim rejected an output), else None
-    generation: int  # bumped by reset / task / policy changes, so views know to rebuild
-    sim_state: Any = dataclasses.field(repr=False)  # the sim.SimState (fields like smoke, for the slices)
-
-    @property
-    def num_spheres(self) -> int:
-        return self.positions.shape[0]
-
-    @property
-    def distances(self) -> np.ndarray:
-        """[K] distance of each sphere to its goal [units]."""
-        return np.linalg.norm(self.positions - self.goals, axis=-1)
-
-
-@dataclasses.dataclass(frozen=True)
-class History:
-    """The last HISTORY_STEPS steps (T of them): for trails and plots."""
-
-    steps: np.ndarray  # [T] step numbers
-    positions: np.ndarray  # [T, K, 3]
-    distances: np.ndarray  # [T, K] distance to goal [units]
-    mean_output: np.ndarray  # [T] mean emitter output
-    max_output: np.ndarray  # [T] max emitter output
-
-
-def validate_goals(goals, num_spheres: int) -> np.ndarray:
-    """[K, 3] float array inside the goal region, or ValueError saying what is wrong."""
-    array = np.asarray(goals, dtype=np.float64)
-    if array.shape != (num_spheres, 3):
-        raise ValueError(f"goals must be {num_spheres} point(s) [x, y, z], got shape {list(array.shape)}")
-    if not np.isfinite(array).all():
-        raise ValueError("goals must be finite numbers (got NaN or infinity)")
-    outside = (array < GOAL_LOW) | (array > GOAL_HIGH)
-    if outside.any():
-        raise ValueError(
-            f"goals must lie in x, y in [{GOAL_LOW[0]:g}, {GOAL_HIGH[0]:g}] and z in "
-            f"[{GOAL_LOW[2]:g}, {GOAL_HIGH[2]:g}], got {array.tolist()}"
-        )
-    return array
-
-
-def clamp_goal(goal) -> np.ndarray:
-    """The nearest point of the goal region (for dragged gizmos); NaN maps to the region's centre."""
-    array = np.nan_to_num(np.asarray(goal, dtype=np.float64), nan=50.0)
-    return np.clip(array, GOAL_LOW, GOAL_HIGH)
 
 
 class WorldRunner:

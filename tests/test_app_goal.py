@@ -10,8 +10,9 @@ from fastapi.testclient import TestClient
 
 import sim
 from app.api import create_app
+from app.policies import available_policies
 from app.recording import RecordingStore
-from app.world_runner import WorldRunner, available_policies
+from app.world_runner import WorldRunner
 
 RESOLUTION = 32  # the policies are trained at 32^3; coarser grids have weaker jets (inlets narrower than a cell)
 STEPS = 300  # 10 s at the playground's 30 steps/s

@@ -7,14 +7,9 @@ import pytest
 
 import models
 import sim
-from app.world_runner import (
-    GOAL_HIGH,
-    GOAL_LOW,
-    TWO_OBJECT_GOALS,
-    PolicyNotFoundError,
-    WorldRunner,
-    clamp_goal,
-)
+from app.goals import GOAL_HIGH, GOAL_LOW, TWO_OBJECT_GOALS
+from app.policies import PolicyNotFoundError
+from app.world_runner import WorldRunner
 
 CFG = sim.SimConfig(resolution=8, smoke=False)
 
@@ -120,9 +115,3 @@ def test_thread_runs_near_its_target_rate_pauses_and_steps(runner):
         runner.request_steps(1)
     with pytest.raises(ValueError, match="steps per second"):
         runner.set_speed(float("nan"))
-
-
-def test_clamp_goal_keeps_dragged_goals_in_the_region():
-    assert np.allclose(clamp_goal([0, 200, 5]), [15, 85, 15])
-    assert np.allclose(clamp_goal([40, 50, 30]), [40, 50, 30])
-    assert np.isfinite(clamp_goal([np.nan, 50, 30])).all()

@@ -1,0 +1,53 @@
+"""The policies the playground can run: the controller API it relies on, and shipped policies loaded by name.
+
+A request names a policy; only names listed under models/pretrained/ are loaded, never a path.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Protocol
+
+import torch
+
+from models import tasks
+
+TASKS = ("keep", "move", "two_objects")
+SPHERES_PER_TASK = {task: tasks.get_task(task).eval.num_spheres for task in TASKS}
+DEFAULT_POLICY = {task: tasks.get_task(task).policy for task in TASKS}  # the policy each task preset names
+
+
+class Policy(Protocol):
+    """The controller API of models/ (see models.RecurrentConvController)."""
+
+    def initial_hidden(self, batch_size: int) -> torch.Tensor: ...
+
+    def __call__(self, positions, velocities, goals, hidden) -> tuple[torch.Tensor, torch.Tensor]: ...
+
+
+PolicyLoader = Callable[[str], Policy]
+
+
+class PolicyNotFoundError(ValueError):
+    """The requested pretrained policy is not shipped (yet)."""
+
+
+def available_policies() -> list[str]:
+    """Names of the pretrained policies under models/pretrained/."""
+    from models import pretrained
+
+    return pretrained.available()
+
+
+def load_pretrained_policy(name: str, device: str = "cpu") -> Policy:
+    """A shipped policy by name only (never a path from a request); a clear error when it is missing."""
+    import models
+    from models import pretrained
+
+    names = pretrained.available()
+    if name not in names:
+        raise PolicyNotFoundError(
+            f"no pretrained policy '{name}' in {pretrained.PRETRAINED_DIR} (available: {names or 'none'}); "
+            f"train one with `fluid-streams train --task {name}` or pick an available one"
+        )
+    return models.load_pretrained(name, device=device)
