@@ -203,6 +203,10 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
         scenario = dataclasses.replace(scenario, head_on_share=cfg.head_on_share)
     if cfg.goal_margin:
         scenario = dataclasses.replace(scenario, goal_margin=cfg.goal_margin)
+    if cfg.wind_fraction is not None:
+        scenario = dataclasses.replace(scenario, wind_fraction=cfg.wind_fraction)
+    if cfg.wind_share is not None:
+        scenario = dataclasses.replace(scenario, wind_share=cfg.wind_share)
     if cfg.passing > 0 and scenario.num_spheres < 2:
         raise ValueError(f"passing needs two or more spheres to pass each other; task '{task}' has one")
     pool = start_pool.load(cfg.start_pool) if cfg.start_pool else None
@@ -360,6 +364,7 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
                             "crossed_share": scenario.crossed_share,
                             "head_on_share": scenario.head_on_share,
                             "goal_margin": scenario.goal_margin,
+                            "wind": [scenario.wind_fraction, scenario.wind_share],
                             "backprop_steps": cfg.backprop_steps,
                             "seed": cfg.seed,
                             "symmetrised_in_training": cfg.symmetrise,

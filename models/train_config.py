@@ -74,6 +74,8 @@ class TrainConfig:
     crossed_share: float | None = None  # two objects: share of starts with sphere 1 right of sphere 2; None: ~half
     head_on_share: float | None = None  # two objects: share of starts moved head-on (models.tasks); None: the task's
     goal_margin: float = 0.0  # goals drawn from the goal box widened by this in x, y and at the top (units)
+    wind_fraction: float | None = None  # largest wind, a fraction of the max emitter speed (<= 0.2); None: the task's
+    wind_share: float | None = None  # share of episodes with wind; None: the task's
     symmetrise: bool = False  # train the policy averaged over the task's symmetries (models.symmetry), as shipped
     seed: int = 0  # seeds the initial weights and every iteration's episodes
     device: str = "auto"  # "auto" (cuda if available), "cpu", "cuda", "cuda:N"
@@ -117,5 +119,10 @@ class TrainConfig:
                 raise ValueError(f"{scale} must be > 0, got {getattr(self, scale)}")
         if not 0.0 <= self.pool_share <= 1.0:
             raise ValueError(f"pool_share must be in [0, 1], got {self.pool_share}")
+        if self.wind_fraction is not None and not 0.0 <= self.wind_fraction <= 0.2:
+            # the simulator refuses winds above 20% of the max emitter speed (sim.SimConfig.max_wind_speed)
+            raise ValueError(f"wind_fraction must be in [0, 0.2] or None, got {self.wind_fraction}")
+        if self.wind_share is not None and not 0.0 <= self.wind_share <= 1.0:
+            raise ValueError(f"wind_share must be in [0, 1] or None, got {self.wind_share}")
         if self.episodes not in ("train", "eval"):
             raise ValueError(f"episodes must be 'train' or 'eval', got '{self.episodes}'")

@@ -151,6 +151,27 @@ def test_crossed_share_overrides_the_two_objects_mix(tmp_path, monkeypatch):
     assert len(drawn) == 2 and (starts[:, 0] > starts[:, 1]).all()
 
 
+def test_wind_overrides_the_windless_two_objects_mix(tmp_path, monkeypatch):
+    drawn = []
+
+    def recording(scenario, *args, **kwargs):
+        episodes = sample_episodes(scenario, *args, **kwargs)
+        drawn.append(episodes.wind.norm(dim=-1))  # [B]: the episodes' wind speeds
+        return episodes
+
+    monkeypatch.setattr(train, "sample_episodes", recording)
+    settings = {**TINY, "iterations": 2, "batch_size": 3, "run_dir": str(tmp_path), "export": "windy"}
+    monkeypatch.setattr(pretrained, "PRETRAINED_DIR", tmp_path / "pretrained")
+    train.main("two_objects", train.TrainConfig(wind_fraction=0.1, wind_share=1.0, **settings))
+    speeds = torch.cat(drawn)
+    largest = 0.1 * sim.SimConfig().max_emitter_speed
+    assert len(drawn) == 2 and (speeds > 0).all() and (speeds <= largest).all()
+    assert pretrained.load_policy(tmp_path / "pretrained" / "windy").training_info["wind"] == [0.1, 1.0]
+    for bad in ({"wind_fraction": 0.3}, {"wind_fraction": float("nan")}, {"wind_share": 1.5}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            train.TrainConfig(**bad)
+
+
 def test_symmetrise_trains_and_exports_the_policy_averaged_over_the_task_symmetries(tmp_path, monkeypatch):
     monkeypatch.setattr(pretrained, "PRETRAINED_DIR", tmp_path / "pretrained")
     config = train.TrainConfig(iterations=1, symmetrise=True, export="averaged", run_dir=str(tmp_path), **TINY)
