@@ -1,5 +1,7 @@
 """Small scenes shared by the simulator tests, and the tiny training settings shared by the training tests."""
 
+import json
+
 import torch
 
 import sim
@@ -9,6 +11,11 @@ from models.tasks import get_task
 
 # A training run small enough for a test: 8^3, episodes of 12-20 steps, no pretrained start.
 TINY = dict(resolution=8, min_steps=12, max_steps=20, backprop_steps=12, batch_size=2, progress=False, init_from=None)
+
+
+def read_log(run_dir):
+    """A training run's metrics.jsonl, one dict per iteration."""
+    return [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
 
 
 def world(resolution=16, batch_size=1, num_spheres=1, dtype=torch.float32, **overrides):
