@@ -6,6 +6,7 @@ import dataclasses
 from typing import Literal
 
 from models.controller import ControllerConfig
+from sim.config import MAX_WIND_FRACTION
 
 # The layers that learn at a scale of their own, and the TrainConfig field that sets it.
 LAYER_LR_SCALES = {
@@ -119,9 +120,9 @@ class TrainConfig:
                 raise ValueError(f"{scale} must be > 0, got {getattr(self, scale)}")
         if not 0.0 <= self.pool_share <= 1.0:
             raise ValueError(f"pool_share must be in [0, 1], got {self.pool_share}")
-        if self.wind_fraction is not None and not 0.0 <= self.wind_fraction <= 0.2:
-            # the simulator refuses winds above 20% of the max emitter speed (sim.SimConfig.max_wind_speed)
-            raise ValueError(f"wind_fraction must be in [0, 0.2] or None, got {self.wind_fraction}")
+        if self.wind_fraction is not None and not 0.0 <= self.wind_fraction <= MAX_WIND_FRACTION:
+            # the simulator refuses stronger winds (sim.SimConfig.max_wind_speed)
+            raise ValueError(f"wind_fraction must be in [0, {MAX_WIND_FRACTION:g}] or None, got {self.wind_fraction}")
         if self.wind_share is not None and not 0.0 <= self.wind_share <= 1.0:
             raise ValueError(f"wind_share must be in [0, 1] or None, got {self.wind_share}")
         if self.episodes not in ("train", "eval"):

@@ -10,6 +10,7 @@ import dataclasses
 import math
 
 ADVECTION_SCHEMES = ("semi_lagrangian", "maccormack")
+MAX_WIND_FRACTION = 0.2  # the largest side wind as a fraction of the max emitter speed: the paper's 20%
 
 
 @dataclasses.dataclass(frozen=True)
@@ -105,4 +106,4 @@ class SimConfig:
     @property
     def max_wind_speed(self) -> float:
         """Largest allowed side wind [units / time]: 20% of the max emitter speed, as in the paper."""
-        return 0.2 * self.max_emitter_speed
+        return MAX_WIND_FRACTION * self.max_emitter_speed
