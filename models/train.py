@@ -61,7 +61,7 @@ from models import fine_tune, losses, pretrained, run_files, start_pool
 from models.controller import RecurrentConvController
 from models.symmetry import SymmetrisedPolicy, task_symmetries
 from models.tasks import Scenario, get_task, pushed, random_pushes, sample_episodes
-from models.train_config import LAYER_LR_SCALES, TrainConfig
+from models.train_config import LAYER_LR_SCALES, SCENARIO_OVERRIDES, TrainConfig
 from sim.rollout import advance
 
 
@@ -195,18 +195,8 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
                 "resumed run reads again); export under another name"
             )
     scenario = spec.train if cfg.episodes == "train" else spec.eval
-    if cfg.high_goal_share is not None:
-        scenario = dataclasses.replace(scenario, high_goal_share=cfg.high_goal_share)
-    if cfg.crossed_share is not None:
-        scenario = dataclasses.replace(scenario, crossed_share=cfg.crossed_share)
-    if cfg.head_on_share is not None:
-        scenario = dataclasses.replace(scenario, head_on_share=cfg.head_on_share)
-    if cfg.goal_margin:
-        scenario = dataclasses.replace(scenario, goal_margin=cfg.goal_margin)
-    if cfg.wind_fraction is not None:
-        scenario = dataclasses.replace(scenario, wind_fraction=cfg.wind_fraction)
-    if cfg.wind_share is not None:
-        scenario = dataclasses.replace(scenario, wind_share=cfg.wind_share)
+    overrides = {name: getattr(cfg, name) for name in SCENARIO_OVERRIDES if getattr(cfg, name) is not None}
+    scenario = dataclasses.replace(scenario, **overrides)
     if cfg.passing > 0 and scenario.num_spheres < 2:
         raise ValueError(f"passing needs two or more spheres to pass each other; task '{task}' has one")
     pool = start_pool.load(cfg.start_pool) if cfg.start_pool else None

@@ -15,6 +15,8 @@ LAYER_LR_SCALES = {
     "average_stem": "error_averages_lr_scale",
 }
 # What a resumed run may change: how long it runs and how it reports; everything else is the checkpoint's.
+# The fields that, when not None, replace those of the task's training scenario (models.tasks.Scenario).
+SCENARIO_OVERRIDES = ("high_goal_share", "crossed_share", "head_on_share", "goal_margin", "wind_fraction", "wind_share")
 RESUME_OVERRIDES = (
     "stop_at",
     "device",
@@ -74,7 +76,7 @@ class TrainConfig:
     high_goal_share: float | None = None  # share of episodes with goal z in the upper half; None: the task's (0)
     crossed_share: float | None = None  # two objects: share of starts with sphere 1 right of sphere 2; None: ~half
     head_on_share: float | None = None  # two objects: share of starts moved head-on (models.tasks); None: the task's
-    goal_margin: float = 0.0  # goals drawn from the goal box widened by this in x, y and at the top (units)
+    goal_margin: float | None = None  # goal box widened by this in x, y and at the top (units); None: the task's
     wind_fraction: float | None = None  # largest wind, a fraction of the max emitter speed (<= 0.2); None: the task's
     wind_share: float | None = None  # share of episodes with wind; None: the task's
     symmetrise: bool = False  # train the policy averaged over the task's symmetries (models.symmetry), as shipped
