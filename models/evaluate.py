@@ -187,6 +187,7 @@ def main(
     freeze_step: int | None = None,
     pause_step: int | None = None,
     pause_steps: int = 60,
+    compile_physics: bool = False,
 ) -> dict:
     """Evaluate a policy on a task and write results/<task>/metrics.json and figures.
 
@@ -221,6 +222,9 @@ def main(
         pause_step: from this step on, for `pause_steps` steps, every emitter is off while the policy runs on (a
             diagnostic: does a pause let the flow die down as calm_step sets it at rest?); None: never.
         pause_steps: the pause's length in steps.
+        compile_physics: run the simulator step through torch.compile (sim.World(compile_step=True)): faster,
+            after a compile of a minute or two per batch shape; the same physics up to float rounding, so an
+            episode can end differently from the eager evaluation's.
     """
     spec = get_task(task)
     if not push_speed >= 0:
@@ -268,7 +272,13 @@ def main(
     positions, outputs = [], []
     for start in tqdm(range(0, episodes, batch_size), disable=not progress, desc=f"eval {task}"):
         chunk = drawn.select(slice(start, start + batch_size))
-        world = sim.World(cfg, batch_size=chunk.positions.shape[0], num_spheres=spec.eval.num_spheres, device=device)
+        world = sim.World(
+            cfg,
+            batch_size=chunk.positions.shape[0],
+            num_spheres=spec.eval.num_spheres,
+            device=device,
+            compile_step=compile_physics,
+        )
         chunk_pushes = pushes[start : start + batch_size] if push_speed > 0 else None
         p, u = rollout(
             net,
@@ -304,6 +314,7 @@ def main(
         "pause": {"step": pause_step, "steps": pause_steps} if pause_step is not None else None,
         "emitter_reach": [net.config.emitter_reach, net.config.emitter_reach_ramp],
         "wall_seconds": round(time.monotonic() - began, 1),
+        "compiled_physics": compile_physics,
         "sim_mismatch": mismatch,
         f"steps_{steps}": summary.summarise(
             positions[:, : steps + 1], goals, outputs[:, :steps], spec.kind, episode_ids

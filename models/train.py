@@ -281,6 +281,7 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
                 batch_size=cfg.batch_size,
                 num_spheres=scenario.num_spheres,
                 device=device,
+                compile_step=cfg.compile_physics,
             )
         _seed_iteration(cfg.seed, rank, iteration, generator)
         # Only a run with a pool draws this, so runs without one replay the episodes they always did.

@@ -14,13 +14,15 @@ LAYER_LR_SCALES = {
     "trace_stem": "output_traces_lr_scale",
     "average_stem": "error_averages_lr_scale",
 }
-# What a resumed run may change: how long it runs and how it reports; everything else is the checkpoint's.
 # The fields that, when not None, replace those of the task's training scenario (models.tasks.Scenario).
 SCENARIO_OVERRIDES = ("high_goal_share", "crossed_share", "head_on_share", "goal_margin", "wind_fraction", "wind_share")
+# What a resumed run may change: how long it runs, where and how fast, and how it reports; everything else is the
+# checkpoint's. (Another device or a compiled step changes the float rounding, not the run's settings.)
 RESUME_OVERRIDES = (
     "stop_at",
     "device",
     "threads",
+    "compile_physics",
     "run_dir",
     "checkpoint_minutes",
     "resume",
@@ -42,6 +44,9 @@ class TrainConfig:
     max_steps: int = 280  # longest episode, steps (the length is uniform in [min_steps, max_steps])
     backprop_steps: int = 80  # truncated BPTT: gradients flow through the last this many steps
     recompute_physics: bool = False  # keep only each window step's input state, rerun the step in backward
+    # run the simulator step through torch.compile (sim.World(compile_step=True)): ~2x faster steps, after a
+    # compile of a minute or two when the run starts
+    compile_physics: bool = False
     lr: float = 1e-3  # Adam learning rate (the paper: stable in [1e-4, 1e-3])
     lr_final: float | None = None  # cosine decay to this at the last iteration (of `iterations`); None: constant lr
     # the error maps' convolution learns at this multiple of the learning rate: switched on in a fine-tune, it

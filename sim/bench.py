@@ -3,7 +3,9 @@
 For each resolution: forward ms/step (B = 1, K = 1), forward+backward ms/step over an 80-step window, memory kept
 for backpropagation per step, and batched forward throughput in episode-steps/s at B = 16, each at every thread
 count asked for; the window is measured twice, storing every step's intermediates and recomputing them
-(``sim.rollout``'s ``recompute``). Prints a table and writes JSON.
+(``sim.rollout``'s ``recompute``). With ``--compile-step`` the worlds run their step through ``torch.compile``
+(``World(compile_step=True)``), each kind of call compiled once, untimed, before it is measured. Prints a table and
+writes JSON.
 """
 
 from __future__ import annotations
@@ -89,20 +91,34 @@ def _median(measure, repeats: int):
     return statistics.median(results)
 
 
-def run(resolution: int, threads: int, device: str, steps: int, window: int, batch: int, repeats: int) -> dict:
+def run(
+    resolution: int,
+    threads: int,
+    device: str,
+    steps: int,
+    window: int,
+    batch: int,
+    repeats: int,
+    compile_step: bool = False,
+) -> dict:
     torch.set_num_threads(threads)
     cfg = SimConfig(resolution=resolution, smoke=False)  # the configuration training uses
-    single = World(cfg, batch_size=1, num_spheres=1, device=device)
+    single = World(cfg, batch_size=1, num_spheres=1, device=device, compile_step=compile_step)
+    batched = World(cfg, batch_size=batch, num_spheres=1, device=device, compile_step=compile_step)
+    if compile_step:  # the first call of each kind compiles its graphs
+        forward_ms(single, 2)
+        backward_window(single, 5, recompute=False)
+        forward_ms(batched, 2)
     forward = _median(lambda: forward_ms(single, steps), repeats)
     backward_window(single, 5, recompute=True)  # the first checkpointed window pays one-off set-up costs
     backward, memory = _median(lambda: backward_window(single, window, recompute=False), repeats)
     backward_recompute, memory_recompute = _median(lambda: backward_window(single, window, recompute=True), repeats)
-    batched = World(cfg, batch_size=batch, num_spheres=1, device=device)
     throughput = batch / _median(lambda: forward_ms(batched, max(steps // 4, 5)), repeats) * 1e3
     return {
         "resolution": resolution,
         "threads": threads,
         "device": device,
+        "compiled": compile_step,
         "forward_ms_per_step": round(forward, 3),
         "forward_backward_ms_per_step": round(backward, 3),
         "kept_mb_per_step": round(memory, 3),
@@ -116,13 +132,14 @@ def run(resolution: int, threads: int, device: str, steps: int, window: int, bat
 def format_table(rows: list[dict]) -> str:
     """The rows as a Markdown table (the README's)."""
     lines = [
-        "| N | threads | forward ms/step | fwd+bwd ms/step | MB/step kept | fwd+bwd ms/step, recompute "
+        "| N | threads | step | forward ms/step | fwd+bwd ms/step | MB/step kept | fwd+bwd ms/step, recompute "
         "| MB/step kept, recompute | B | batched episode-steps/s |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
-            f"| {r['resolution']} | {r['threads']} | {r['forward_ms_per_step']:.2f} | "
+            f"| {r['resolution']} | {r['threads']} | {'compiled' if r['compiled'] else 'eager'} | "
+            f"{r['forward_ms_per_step']:.2f} | "
             f"{r['forward_backward_ms_per_step']:.2f} | {r['kept_mb_per_step']:.2f} | "
             f"{r['forward_backward_ms_per_step_recompute']:.2f} | {r['kept_mb_per_step_recompute']:.2f} | "
             f"{r['batch']} | {r['batched_episode_steps_per_s']:.1f} |"
@@ -138,6 +155,7 @@ def main(
     window: int = 80,
     batch: int = 16,
     repeats: int = 3,
+    compile_step: bool = False,
     out: Path = Path("bench.json"),
 ) -> list[dict]:
     """Measure the simulator and write a JSON report.
@@ -150,9 +168,10 @@ def main(
         window: backpropagation window (training uses 80).
         batch: batch size of the throughput measurement.
         repeats: each number is the median of this many runs (the machine may be shared).
+        compile_step: run the step through torch.compile (sim.World(compile_step=True)).
         out: JSON file to write.
     """
-    rows = [run(n, t, device, steps, window, batch, repeats) for n in resolutions for t in threads]
+    rows = [run(n, t, device, steps, window, batch, repeats, compile_step) for n in resolutions for t in threads]
     print(format_table(rows))
     best = {
         n: min((r for r in rows if r["resolution"] == n), key=lambda r: r["forward_backward_ms_per_step"])["threads"]

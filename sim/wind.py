@@ -14,11 +14,12 @@ import torch
 from sim.grid import face_shape
 
 
-def inflow_pad(wind: torch.Tensor, inflow_value: torch.Tensor):
+def inflow_pad(wind: torch.Tensor, inflow_value: torch.Tensor, calm: bool | None = None):
     """The ghost rule ``pad(field, axis)`` for a field [B, X, Y, Z] that takes ``inflow_value`` [B] upwind.
 
     Along x and y, each end's ghost is the inflow value in the batch elements where the wind blows in through
-    that end, and a copy of the boundary layer elsewhere; along z both ends copy.
+    that end, and a copy of the boundary layer elsewhere; along z both ends copy. ``calm``: whether no episode
+    has wind (then every ghost copies); checked when None.
     """
     value = inflow_value.view(-1, 1, 1, 1)
     # Blend weights rather than torch.where, which is slow on the CPU: 1 where the wind blows in, else 0.
@@ -26,7 +27,8 @@ def inflow_pad(wind: torch.Tensor, inflow_value: torch.Tensor):
         ((wind[:, a] > 0).to(wind.dtype).view(-1, 1, 1, 1), (wind[:, a] < 0).to(wind.dtype).view(-1, 1, 1, 1))
         for a in range(2)
     ]
-    calm = not bool(wind.any())
+    if calm is None:
+        calm = not bool(wind.any())
 
     def pad(field: torch.Tensor, axis: int) -> torch.Tensor:
         dim = axis + 1
@@ -41,9 +43,9 @@ def inflow_pad(wind: torch.Tensor, inflow_value: torch.Tensor):
     return pad
 
 
-def component_pad(wind: torch.Tensor, axis: int):
+def component_pad(wind: torch.Tensor, axis: int, calm: bool | None = None):
     """The ghost rule for the velocity component along ``axis``: the wind's own component comes in upwind."""
-    return inflow_pad(wind, wind[:, axis] if axis < 2 else torch.zeros_like(wind[:, 0]))
+    return inflow_pad(wind, wind[:, axis] if axis < 2 else torch.zeros_like(wind[:, 0]), calm)
 
 
 def smoke_pad(wind: torch.Tensor):

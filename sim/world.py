@@ -9,6 +9,11 @@ step(params, state, outputs) -> state:
     move the spheres: pressure + gravity   (sim.spheres)
     resolve floor and sphere contacts      (sim.spheres)
     advance the smoke                      (sim.smoke)
+
+The step branches on tensor values in two places: the advection's fast path when every backtrace stays within
+one cell, and the ghosts' inflow when some episode has wind. ``World(compile_step=True)`` decides both before the
+step and runs it through ``torch.compile`` (one fused graph, no host sync inside), about twice as fast on the CPU;
+its values match the eager step's up to float rounding.
 """
 
 from __future__ import annotations
@@ -52,16 +57,20 @@ class SimParams:
         )
 
 
-def self_advect(velocity, wind: torch.Tensor, cfg: SimConfig):
-    """Advect each velocity component along the flow, the upwind sides' ghosts bringing in the wind."""
+def self_advect(velocity, wind: torch.Tensor, cfg: SimConfig, near: bool | None = None, calm: bool | None = None):
+    """Advect each velocity component along the flow, the upwind sides' ghosts bringing in the wind.
+
+    near: every backtrace moves at most one cell per axis; calm: no episode has wind. Each is checked when None.
+    """
     centred = [to_cells(component, axis) for axis, component in enumerate(velocity)]
     scale = cfg.dt / cfg.cell_size
     displacements = [
         tuple(v * scale for v in velocity_at_faces(centred, component, axis)) for axis, component in enumerate(velocity)
     ]
-    near = within_one_cell(*displacements)
+    if near is None:
+        near = within_one_cell(*displacements)
     return tuple(
-        advect(component, displacement, component_pad(wind, axis), cfg.advection, near)
+        advect(component, displacement, component_pad(wind, axis, calm), cfg.advection, near)
         for axis, (component, displacement) in enumerate(zip(velocity, displacements))
     )
 
@@ -73,10 +82,15 @@ def diffuse(velocity, cfg: SimConfig):
     return tuple(v + cfg.viscosity * cfg.dt * laplacian(v, cfg.cell_size) for v in velocity)
 
 
-def step(params: SimParams, state: SimState, outputs: torch.Tensor) -> SimState:
-    """Advance every episode by one time step under emitter outputs [B, G, G] in [0, 1]. Differentiable."""
+def step(
+    params: SimParams, state: SimState, outputs: torch.Tensor, near: bool | None = None, calm: bool | None = None
+) -> SimState:
+    """Advance every episode by one time step under emitter outputs [B, G, G] in [0, 1]. Differentiable.
+
+    near, calm: the two branches (module docstring), decided by the caller or, when None, here.
+    """
     cfg = params.cfg
-    velocity = self_advect(state.velocity, state.wind, cfg)
+    velocity = self_advect(state.velocity, state.wind, cfg, near, calm)
     velocity = diffuse(velocity, cfg)
 
     width = cfg.soft_width * cfg.cell_size
@@ -145,6 +159,10 @@ class World:
     >>> world = World(SimConfig(), batch_size=4, num_spheres=1)
     >>> state = world.reset(positions=torch.tensor([50., 50., 30.]).expand(4, 1, 3))
     >>> state = world.step(state, torch.full((4, 8, 8), 0.5))
+
+    compile_step: run the step through ``torch.compile`` (module docstring). The first step of each batch shape
+    then compiles for a minute or two (kernels are cached on disk for later processes), so it pays for runs of
+    many thousand steps: training and evaluation, not the playground.
     """
 
     def __init__(
@@ -154,6 +172,7 @@ class World:
         num_spheres: int = 1,
         device="cpu",
         dtype: torch.dtype = torch.float32,
+        compile_step: bool = False,
     ):
         if not isinstance(batch_size, int) or batch_size < 1:
             raise ValueError(f"batch_size must be a positive int, got {batch_size!r}")
@@ -167,6 +186,13 @@ class World:
         self.device = _resolve_device(device)
         self.dtype = dtype
         self.params = SimParams.create(self.cfg, self.device, dtype)
+        self._compiled_step = None
+        if compile_step:
+            # One graph per combination of the two branches, grad mode, whether the state requires grad (a
+            # truncated-BPTT window's first step does not) and batch size: more than dynamo's default of 8.
+            torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 32)
+            # dynamic=False: a World's shapes never change, and static shapes compile to the fastest kernels.
+            self._compiled_step = torch.compile(step, dynamic=False)
 
     def _check(self, name: str, value, shape: tuple[int, ...]) -> torch.Tensor:
         if not isinstance(value, torch.Tensor):
@@ -244,4 +270,26 @@ class World:
                 f"state has positions of shape {list(state.positions.shape)}, this world expects "
                 f"[{self.batch_size}, {self.num_spheres}, 3]"
             )
-        return step(self.params, state, outputs)
+        if self._compiled_step is None:
+            return step(self.params, state, outputs)
+        # The step counter, a Python int, would be compiled in as a constant, one graph per value: it is counted
+        # out here instead.
+        advanced = self._compiled_step(
+            self.params,
+            dataclasses.replace(state, step=0),
+            outputs,
+            near=self._within_one_cell(state),
+            calm=self._calm(state),
+        )
+        return dataclasses.replace(advanced, step=state.step + 1)
+
+    def _within_one_cell(self, state: SimState) -> bool:
+        """Whether the fastest fluid moves at most one cell per step: then so does every backtrace, whose
+        displacements are averages of the velocity (a bound that can send an edge case down the general path,
+        which gives the same values)."""
+        fastest = max(float(component.detach().abs().max()) for component in state.velocity)
+        return fastest * self.cfg.dt / self.cfg.cell_size <= 1
+
+    @staticmethod
+    def _calm(state: SimState) -> bool:
+        return not bool(state.wind.any())
