@@ -44,8 +44,8 @@ class TrainConfig:
     max_steps: int = 280  # longest episode, steps (the length is uniform in [min_steps, max_steps])
     backprop_steps: int = 80  # truncated BPTT: gradients flow through the last this many steps
     recompute_physics: bool = False  # keep only each window step's input state, rerun the step in backward
-    # run the simulator step through torch.compile (sim.World(compile_step=True)): ~2x faster steps, after a
-    # compile of a minute or two when the run starts
+    # run the simulator step through torch.compile (sim.World(compile_step=True)): 3x faster simulator steps
+    # (1.7x the two_objects co-training's iterations), after a compile of a minute or two when the run starts
     compile_physics: bool = False
     lr: float = 1e-3  # Adam learning rate (the paper: stable in [1e-4, 1e-3])
     lr_final: float | None = None  # cosine decay to this at the last iteration (of `iterations`); None: constant lr

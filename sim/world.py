@@ -12,8 +12,8 @@ step(params, state, outputs) -> state:
 
 The step branches on tensor values in two places: the advection's fast path when every backtrace stays within
 one cell, and the ghosts' inflow when some episode has wind. ``World(compile_step=True)`` decides both before the
-step and runs it through ``torch.compile`` (one fused graph, no host sync inside), about twice as fast on the CPU;
-its values match the eager step's up to float rounding.
+step and runs it through ``torch.compile`` (one fused graph, no host sync inside): 3x faster forward and backward
+at 32^3 on the CPU (README, Benchmark), its values the eager step's up to float rounding.
 """
 
 from __future__ import annotations
