@@ -187,7 +187,8 @@ def main(
     freeze_step: int | None = None,
     pause_step: int | None = None,
     pause_steps: int = 60,
-    compile_physics: bool = False,
+    compile_step: bool = False,
+    compile_policy: bool = False,
 ) -> dict:
     """Evaluate a policy on a task and write results/<task>/metrics.json and figures.
 
@@ -222,9 +223,11 @@ def main(
         pause_step: from this step on, for `pause_steps` steps, every emitter is off while the policy runs on (a
             diagnostic: does a pause let the flow die down as calm_step sets it at rest?); None: never.
         pause_steps: the pause's length in steps.
-        compile_physics: run the simulator step through torch.compile (sim.World(compile_step=True)): faster,
-            after a compile of a minute or two per batch shape; the same physics up to float rounding, so an
-            episode can end differently from the eager evaluation's.
+        compile_step: run the simulator step through torch.compile (sim.World(compile_step=True)): faster
+            after a compile of a minute or two; the same physics up to float rounding, so an episode can end
+            differently from the eager evaluation's.
+        compile_policy: run the policy through torch.compile too (its compile takes about as long as it saves
+            in a 600-step evaluation: README, Benchmark).
     """
     spec = get_task(task)
     if not push_speed >= 0:
@@ -252,6 +255,8 @@ def main(
             raise ValueError(f"policy '{policy or spec.policy}' is averaged over its symmetries already")
         symmetries = task_symmetries(spec.eval.num_spheres, spec.eval.fixed_goals, net.config.scales.domain_size)
         net = SymmetrisedPolicy(net, symmetries)
+    if compile_policy:
+        net.compile(dynamic=False)
     total = max(steps, long_steps)
     generator = torch.Generator().manual_seed(seed)
     cfg = sim.SimConfig(resolution=resolution, smoke=False)
@@ -277,7 +282,7 @@ def main(
             batch_size=chunk.positions.shape[0],
             num_spheres=spec.eval.num_spheres,
             device=device,
-            compile_step=compile_physics,
+            compile_step=compile_step,
         )
         chunk_pushes = pushes[start : start + batch_size] if push_speed > 0 else None
         p, u = rollout(
@@ -314,7 +319,7 @@ def main(
         "pause": {"step": pause_step, "steps": pause_steps} if pause_step is not None else None,
         "emitter_reach": [net.config.emitter_reach, net.config.emitter_reach_ramp],
         "wall_seconds": round(time.monotonic() - began, 1),
-        "compiled_physics": compile_physics,
+        "compiled": {"step": compile_step, "policy": compile_policy},
         "sim_mismatch": mismatch,
         f"steps_{steps}": summary.summarise(
             positions[:, : steps + 1], goals, outputs[:, :steps], spec.kind, episode_ids

@@ -119,7 +119,9 @@ def observation_maps(
     for name, t in (("positions", positions), ("velocities", velocities), ("goals", goals)):
         if t.dim() != 3 or t.shape[-1] != 3:
             raise ValueError(f"{name} must have shape [B, K, 3], got {list(t.shape)}")
-        if not torch.isfinite(t).all():
+        # Skipped in a compiled policy (train / eval --compile-policy), where this host sync would split the graph:
+        # there the inputs come from the simulator.
+        if not torch.compiler.is_compiling() and not torch.isfinite(t).all():
             raise ValueError(f"{name} contains NaN or infinite values")
     if positions.shape != velocities.shape or positions.shape != goals.shape:
         raise ValueError(

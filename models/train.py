@@ -251,6 +251,8 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
         shipped = SymmetrisedPolicy(policy, task_symmetries(scenario.num_spheres, scenario.fixed_goals, size))
     if cfg.alongside:
         shipped = fine_tune.ensemble_alongside(cfg.alongside, shipped, device)
+    if cfg.compile_policy:
+        shipped.compile(dynamic=False)  # in place: the state dict's names stay those checkpoints hold
     model = shipped
     if world_size > 1:
         model = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device] if device.type == "cuda" else None)
@@ -281,7 +283,7 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
                 batch_size=cfg.batch_size,
                 num_spheres=scenario.num_spheres,
                 device=device,
-                compile_step=cfg.compile_physics,
+                compile_step=cfg.compile_step,
             )
         _seed_iteration(cfg.seed, rank, iteration, generator)
         # Only a run with a pool draws this, so runs without one replay the episodes they always did.

@@ -22,7 +22,8 @@ RESUME_OVERRIDES = (
     "stop_at",
     "device",
     "threads",
-    "compile_physics",
+    "compile_step",
+    "compile_policy",
     "run_dir",
     "checkpoint_minutes",
     "resume",
@@ -44,9 +45,10 @@ class TrainConfig:
     max_steps: int = 280  # longest episode, steps (the length is uniform in [min_steps, max_steps])
     backprop_steps: int = 80  # truncated BPTT: gradients flow through the last this many steps
     recompute_physics: bool = False  # keep only each window step's input state, rerun the step in backward
-    # run the simulator step through torch.compile (sim.World(compile_step=True)): 3x faster simulator steps
-    # (1.7x the two_objects co-training's iterations), after a compile of a minute or two when the run starts
-    compile_physics: bool = False
+    compile_step: bool = False  # run the simulator step through torch.compile (sim.World(compile_step=True))
+    # run the policy through torch.compile too; with compile_step, iterations 2-3x faster (README, Training),
+    # after a compile of a minute or two when the run starts
+    compile_policy: bool = False
     lr: float = 1e-3  # Adam learning rate (the paper: stable in [1e-4, 1e-3])
     lr_final: float | None = None  # cosine decay to this at the last iteration (of `iterations`); None: constant lr
     # the error maps' convolution learns at this multiple of the learning rate: switched on in a fine-tune, it

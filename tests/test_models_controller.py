@@ -176,3 +176,14 @@ def test_output_traces_in_the_config():
     policy = make(output_traces=(25.0,))
     with pytest.raises(ValueError, match=r"hidden state must be \[1, 17, 8, 8\]"):
         policy(*inputs(1, 1), make().initial_hidden(1))
+
+
+@pytest.mark.parametrize(
+    "options", [{}, {"error_maps": True, "output_traces": (25.0, 100.0), "error_averages": (50.0,)}]
+)
+def test_policy_is_one_graph_for_torch_compile(options):
+    # train / eval --compile-policy compile the policy whole: a graph break would cost it most of its speed-up
+    policy = make(2, **options).train()
+    positions, velocities, goals = inputs(3, 2)
+    explanation = torch._dynamo.explain(policy)(positions, velocities, goals, policy.initial_hidden(3))
+    assert explanation.graph_break_count == 0 and explanation.graph_count == 1
