@@ -71,6 +71,23 @@ def test_resume_continues_exactly(tmp_path):
     assert strip(read_log(straight)) == strip(read_log(split))
 
 
+def test_compile_flags_reach_the_simulator_and_the_policy(tmp_path, monkeypatch):
+    # torch.compile stood in by a recorder that returns the function unchanged: the compiled code paths (the
+    # world's uncounted, pre-decided step; the policy compiled in place) run without inductor's minutes
+    compiled = []
+    monkeypatch.setattr(torch, "compile", lambda function, **options: compiled.append(function) or function)
+    eager, flagged = tmp_path / "eager", tmp_path / "compiled"
+    train.main("move", train.TrainConfig(iterations=2, run_dir=str(eager), **TINY))
+    assert compiled == []
+    flags = {"compile_step": True, "compile_policy": True}
+    train.main("move", train.TrainConfig(iterations=2, stop_at=1, run_dir=str(flagged), **TINY, **flags))
+    assert sim.world.step in compiled and len(compiled) == 2  # the step, and the policy's call
+    # a resumed run may drop them (RESUME_OVERRIDES), and the run is the same either way
+    train.main("move", train.TrainConfig(iterations=2, run_dir=str(flagged), resume=True, **TINY))
+    strip = lambda log: [{k: v for k, v in r.items() if k != "seconds"} for r in log]  # noqa: E731
+    assert strip(read_log(eager)) == strip(read_log(flagged))
+
+
 def test_cosine_learning_rate_decays_from_lr_to_lr_final(tmp_path):
     config = train.TrainConfig(iterations=3, run_dir=str(tmp_path), lr=1e-3, lr_final=1e-4, **TINY)
     train.main("move", config)
