@@ -51,9 +51,12 @@ def _interpolate_far(padded: torch.Tensor, displacement: torch.Tensor, dim: int)
     return torch.lerp(padded.gather(dim, low), padded.gather(dim, low + 1), fraction)
 
 
-def within_one_cell(*displacements: Displacement) -> bool:
-    """Whether every backtrace moves at most one cell per axis, so the fast interpolation applies."""
-    return bool(max(d.detach().abs().max() for displacement in displacements for d in displacement) <= 1)
+def within_one_cell(*displacements: Displacement, scale: float = 1.0) -> bool:
+    """Whether every backtrace moves at most one cell per axis, so the fast interpolation applies.
+
+    The displacements are in cells, or in other units times ``scale`` cells (velocities with dt / cell_size).
+    """
+    return bool(max(d.detach().abs().max() for displacement in displacements for d in displacement) * scale <= 1)
 
 
 def _split_pass(field: torch.Tensor, displacement: Displacement, pad: Pad, order, near: bool) -> torch.Tensor:

@@ -14,6 +14,11 @@ import torch
 from sim.grid import face_shape
 
 
+def is_calm(wind: torch.Tensor) -> bool:
+    """Whether no episode of the batch has wind, wind [B, 2] (then every ghost copies its boundary layer)."""
+    return not bool(wind.any())
+
+
 def inflow_pad(wind: torch.Tensor, inflow_value: torch.Tensor, calm: bool | None = None):
     """The ghost rule ``pad(field, axis)`` for a field [B, X, Y, Z] that takes ``inflow_value`` [B] upwind.
 
@@ -28,7 +33,7 @@ def inflow_pad(wind: torch.Tensor, inflow_value: torch.Tensor, calm: bool | None
         for a in range(2)
     ]
     if calm is None:
-        calm = not bool(wind.any())
+        calm = is_calm(wind)
 
     def pad(field: torch.Tensor, axis: int) -> torch.Tensor:
         dim = axis + 1

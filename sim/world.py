@@ -28,7 +28,7 @@ from sim.config import SimConfig
 from sim.grid import laplacian, to_cells, velocity_at_cells, velocity_at_faces
 from sim.pressure import PressureSolver, project
 from sim.state import SimState
-from sim.wind import component_pad, uniform_wind
+from sim.wind import component_pad, is_calm, uniform_wind
 
 
 @dataclasses.dataclass(frozen=True)
@@ -278,18 +278,13 @@ class World:
             self.params,
             dataclasses.replace(state, step=0),
             outputs,
-            near=self._within_one_cell(state),
-            calm=self._calm(state),
+            near=self.fluid_within_one_cell(state),
+            calm=is_calm(state.wind),
         )
         return dataclasses.replace(advanced, step=state.step + 1)
 
-    def _within_one_cell(self, state: SimState) -> bool:
+    def fluid_within_one_cell(self, state: SimState) -> bool:
         """Whether the fastest fluid moves at most one cell per step: then so does every backtrace, whose
         displacements are averages of the velocity (a bound that can send an edge case down the general path,
         which gives the same values)."""
-        fastest = max(float(component.detach().abs().max()) for component in state.velocity)
-        return fastest * self.cfg.dt / self.cfg.cell_size <= 1
-
-    @staticmethod
-    def _calm(state: SimState) -> bool:
-        return not bool(state.wind.any())
+        return within_one_cell(state.velocity, scale=self.cfg.dt / self.cfg.cell_size)

@@ -52,7 +52,7 @@ def test_fluid_faster_than_a_cell_per_step_takes_the_general_path(uncompiled):
     (eager, state), (compiled, _) = scene(), scene(compile_step=True)
     cells_per_step = eager.cfg.dt / eager.cfg.cell_size
     fast = dataclasses.replace(state, velocity_x=torch.full_like(state.velocity_x, 1.5 / cells_per_step))
-    assert compiled._within_one_cell(state) and not compiled._within_one_cell(fast)
+    assert compiled.fluid_within_one_cell(state) and not compiled.fluid_within_one_cell(fast)
     outputs = torch.full((2, 8, 8), 0.5)
     stepped, expected = compiled.step(fast, outputs), eager.step(fast, outputs)
     assert torch.allclose(stepped.velocity_x, expected.velocity_x, atol=1e-5)
