@@ -12,10 +12,17 @@ A member with output traces (models.controller) records in them the outputs it a
 the members' mean, so its memory of the flow is wrong in an ensemble; with `--shared-traces` every member's traces
 follow the mean instead (on keep it changed little: models/EXPERIMENTS.md, "keep_traces further").
 
+`--weights` gives each member its share of the outputs (normalised to sum to 1; by default equal shares), so a
+member weighs half beside three others without being listed three times, and without three times its run time:
+
+    fluid-streams ensemble --policies two_objects_flow a b c --weights 3 1 1 1 --export two_objects_bag3
+
 A saved ensemble is a directory with one sub-directory per member, each a policy as models.pretrained saves it.
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 import tyro
@@ -26,12 +33,15 @@ class EnsemblePolicy(nn.Module):
     """policy(positions, velocities, goals, h) -> (mean of the members' outputs, h), one control step.
 
     shared_traces: every member's output traces follow the mean the emitters get, not its own outputs.
+    weights: one per member, > 0, the members' shares of the mean once divided by their sum; None or all equal:
+        the plain mean (the `weights` attribute is then None).
     """
 
-    def __init__(self, members: list[nn.Module], shared_traces: bool = False):
+    def __init__(self, members: list[nn.Module], shared_traces: bool = False, weights: list[float] | None = None):
         super().__init__()
         if len(members) < 2:
             raise ValueError(f"an ensemble needs at least two policies, got {len(members)}")
+        self.weights = normalised_weights(weights, len(members))
         first = members[0].config
         for i, member in enumerate(members[1:], start=1):
             c = member.config
@@ -57,7 +67,11 @@ class EnsemblePolicy(nn.Module):
     def forward(self, positions, velocities, goals, h):
         """positions, velocities, goals: [B, K, 3]; h as initial_hidden(B) -> outputs [B, G, G], h."""
         steps = [member(positions, velocities, goals, part) for member, part in zip(self.members, self._split(h))]
-        outputs = torch.stack([u for u, _ in steps]).mean(dim=0)
+        outputs = torch.stack([u for u, _ in steps])  # [members, B, G, G]
+        if self.weights is None:
+            outputs = outputs.mean(dim=0)
+        else:
+            outputs = torch.tensordot(outputs.new_tensor(self.weights), outputs, dims=1)
         if self.shared_traces:
             steps = [(u, member.shifted_traces(h_m, outputs - u)) for member, (u, h_m) in zip(self.members, steps)]
         return outputs, self._joined([h_m for _, h_m in steps])
@@ -85,13 +99,33 @@ class EnsemblePolicy(nn.Module):
         ]
 
 
-def main(policies: list[str], export: str, shared_traces: bool = False) -> None:
+def normalised_weights(weights: list[float] | None, members: int) -> tuple[float, ...] | None:
+    """`weights` divided by their sum; None for None or equal weights (the plain mean). ValueError if any is not
+    a finite number > 0 or their count is not `members`."""
+    if weights is None:
+        return None
+    if not isinstance(weights, (list, tuple)):
+        raise ValueError(f"ensemble weights must be a list of numbers, one per member, got {weights!r}")
+    if len(weights) != members:
+        raise ValueError(f"an ensemble of {members} policies needs {members} weights, got {len(weights)}")
+    for w in weights:
+        if isinstance(w, bool) or not isinstance(w, (int, float)) or not math.isfinite(w) or w <= 0:
+            raise ValueError(f"ensemble weights must be finite numbers > 0, got {list(weights)!r}")
+    if len(set(weights)) == 1:
+        return None
+    total = math.fsum(weights)
+    return tuple(w / total for w in weights)
+
+
+def main(policies: list[str], export: str, shared_traces: bool = False, weights: list[float] | None = None) -> None:
     """Save the output ensemble of `policies` as models/pretrained/<export>/.
 
     Args:
         policies: two or more pretrained policy names or directories (none an ensemble itself).
         export: name of the new pretrained policy.
         shared_traces: every member's output traces follow the outputs the emitters get, the members' mean.
+        weights: one per policy, > 0: each member's share of the outputs, once divided by their sum; equal
+            shares if not given.
     """
     from models import pretrained  # here, not at the top: models.pretrained imports this module
 
@@ -102,11 +136,14 @@ def main(policies: list[str], export: str, shared_traces: bool = False) -> None:
     for name, member in zip(policies, members):
         if isinstance(member, EnsemblePolicy):
             raise ValueError(f"policy '{name}' is an ensemble already; name its members instead")
-    ensemble = EnsemblePolicy(members, shared_traces)
+    ensemble = EnsemblePolicy(members, shared_traces, weights)
     ensemble.training_info = {"ensemble_of": list(policies)}
+    if ensemble.weights is not None:
+        ensemble.training_info["weights"] = list(ensemble.weights)
     pretrained.save_policy(ensemble, target, ensemble.training_info)
     shared = ", their output traces following the mean" if shared_traces else ""
-    print(f"saved {export}: the outputs of {', '.join(policies)} averaged{shared}")
+    shares = f" with shares {', '.join(f'{w:.3g}' for w in ensemble.weights)}" if ensemble.weights else ""
+    print(f"saved {export}: the outputs of {', '.join(policies)} averaged{shares}{shared}")
 
 
 if __name__ == "__main__":

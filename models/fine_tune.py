@@ -36,12 +36,16 @@ def with_changeable_fields(source: ControllerConfig, target: ControllerConfig) -
 
 
 def ensemble_alongside(name: str, trained: torch.nn.Module, device) -> EnsemblePolicy:
-    """The ensemble of the frozen pretrained policy (or an ensemble's members) `name` and the trained policy, last."""
+    """The ensemble of the frozen pretrained policy (or an ensemble's members) `name` and the trained policy, last,
+    with an equal share: 1 / (n + 1) beside n members, which split the rest as their own weights say."""
     partner = pretrained.load_pretrained(name, device=device)
     partner.requires_grad_(False)  # stays in eval mode too: no dropout in the frozen members
     members = list(partner.members) if isinstance(partner, EnsemblePolicy) else [partner]
+    weights = None
+    if isinstance(partner, EnsemblePolicy) and partner.weights is not None:
+        weights = [w * len(members) for w in partner.weights] + [1.0]
     try:
-        ensemble = EnsemblePolicy([*members, trained])
+        ensemble = EnsemblePolicy([*members, trained], weights=weights)
     except ValueError as err:
         raise ValueError(f"--alongside {name}: {err}") from err
     ensemble.partner_names = partner.training_info.get("ensemble_of") or [name]
@@ -57,7 +61,10 @@ def export_policy(shipped: torch.nn.Module, directory: pathlib.Path, training: d
     trained.training_info = training
     member = f"{directory.name}/member_{len(shipped.members) - 1}"
     names = [*shipped.partner_names, f"a policy trained alongside them ({member})"]
-    pretrained.save_policy(shipped, directory, {"ensemble_of": names, "sim": training["sim"]})
+    record = {"ensemble_of": names, "sim": training["sim"]}
+    if shipped.weights is not None:
+        record["weights"] = list(shipped.weights)
+    pretrained.save_policy(shipped, directory, record)
 
 
 def start_from(policy: RecurrentConvController, init_from: str, controller: ControllerConfig) -> None:

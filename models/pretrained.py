@@ -3,8 +3,9 @@
 The weights are safetensors (no code runs on load); config.json holds the ControllerConfig under "controller",
 free-form facts about the training run under "training" and, for a policy averaged over its task's symmetries
 (models.symmetry), those symmetries under "symmetries". An output ensemble (models.ensemble) is a directory of
-its members, each saved so, and a config.json that names them under "ensemble". Anything wrong with a file is a
-ValueError that names the file and says what is wrong.
+its members, each saved so, and a config.json that names them under "ensemble" (and their shares of the outputs
+under "weights" when unequal). Anything wrong with a file is a ValueError that names the file and says what is
+wrong.
 """
 
 from __future__ import annotations
@@ -40,6 +41,8 @@ def save_policy(
         config = {"ensemble": names, "training": training or {}}
         if policy.shared_traces:
             config["shared_traces"] = True
+        if policy.weights is not None:
+            config["weights"] = list(policy.weights)
         _write_config(directory, config)
         return
     symmetries = None
@@ -80,7 +83,7 @@ def _load_ensemble(directory: pathlib.Path, data: dict, device) -> EnsemblePolic
     if not isinstance(shared_traces, bool):
         raise ValueError(f"{config_path}: 'shared_traces' must be true or false, got {shared_traces!r}")
     try:
-        ensemble = EnsemblePolicy(members, shared_traces)
+        ensemble = EnsemblePolicy(members, shared_traces, data.get("weights"))
     except ValueError as err:
         raise ValueError(f"{config_path}: {err}") from err
     ensemble.training_info = {**data.get("training", {}), "sim": members[0].training_info.get("sim")}

@@ -123,6 +123,8 @@ def table(results_dir: pathlib.Path = RESULTS_DIR, steps: int = 600, long_steps:
             iterations = "weight average of " + ", ".join(training["averaged_from"])
         if training.get("ensemble_of"):
             iterations = "outputs of " + " and ".join(training["ensemble_of"]) + " averaged"
+            if training.get("weights"):
+                iterations += " (shares " + ", ".join(f"{w:.3g}" for w in training["weights"]) + ")"
         reach = result.get("emitter_reach")  # absent from metrics written before it existed
         if reach and reach[0] > 0:
             iterations = f"{iterations}; emitters gated off beyond {reach[0] + reach[1] / 2:g} units of the sphere"

@@ -171,3 +171,47 @@ def test_the_command_saves_an_ensemble_and_refuses_to_nest_one(tmp_path, monkeyp
         ensemble.main(["pair", "p0"], "nested")
     with pytest.raises(ValueError, match="exists already"):
         ensemble.main(["p0", "p1"], "pair")
+
+
+def test_weights_share_the_outputs_as_listing_a_member_several_times_does():
+    # The bag of session 59: one member listed three times beside three others is the ensemble weighted 3:1:1:1,
+    # at four members' cost instead of six.
+    members = [_controller(seed) for seed in range(4)]
+    weighted = EnsemblePolicy(members, weights=[3, 1, 1, 1])
+    assert weighted.weights == (0.5, 1 / 6, 1 / 6, 1 / 6)
+    listed = EnsemblePolicy([members[0], members[0], *members])
+    torch.testing.assert_close(_steps(weighted), _steps(listed))
+    assert not torch.allclose(_steps(weighted), _steps(EnsemblePolicy(members)))
+    assert EnsemblePolicy(members, weights=[2.0] * 4).weights is None  # equal shares: the plain mean
+    for bad, message in (
+        ([1, 1], "needs 4 weights, got 2"),
+        ([1, 0, 1, 1], "finite numbers > 0"),
+        ([1, float("nan"), 1, 1], "finite numbers > 0"),
+        ([1, "2", 1, 1], "finite numbers > 0"),
+        (3, "a list of numbers"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            EnsemblePolicy(members, weights=bad)
+
+
+def test_weights_are_saved_loaded_and_checked(tmp_path, monkeypatch):
+    monkeypatch.setattr(pretrained, "PRETRAINED_DIR", tmp_path)
+    for seed in (0, 1, 2):
+        pretrained.save_policy(_controller(seed), tmp_path / f"p{seed}")
+    ensemble.main(["p0", "p1", "p2"], "weighted", weights=[2.0, 1.0, 1.0])
+    ensemble.main(["p0", "p1", "p2"], "equal", weights=[1.0, 1.0, 1.0])
+    weighted = pretrained.load_pretrained("weighted")
+    assert weighted.weights == (0.5, 0.25, 0.25) and weighted.training_info["weights"] == [0.5, 0.25, 0.25]
+    members = [pretrained.load_pretrained(f"p{seed}") for seed in (0, 1, 2)]
+    torch.testing.assert_close(_steps(weighted), _steps(EnsemblePolicy(members, weights=[2, 1, 1])))
+    equal = tmp_path / "equal" / "config.json"
+    assert "weights" not in json.loads(equal.read_text()) and pretrained.load_pretrained("equal").weights is None
+    config = tmp_path / "weighted" / "config.json"
+    saved = json.loads(config.read_text())
+    for bad, message in (([0.5, 0.5], "needs 3 weights"), ([0.5, -0.25, 0.75], "> 0"), ("heavy", "list of numbers")):
+        config.write_text(json.dumps({**saved, "weights": bad}))
+        with pytest.raises(ValueError, match=f"{config}.*{message}"):
+            pretrained.load_policy(tmp_path / "weighted")
+    with pytest.raises(ValueError, match="needs 3 weights"):
+        ensemble.main(["p0", "p1", "p2"], "short", weights=[1.0, 2.0])
+    assert not (tmp_path / "short").exists()

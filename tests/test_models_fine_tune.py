@@ -46,6 +46,16 @@ def test_alongside_trains_a_member_of_an_ensemble_with_the_others_frozen(tmp_pat
         losses.append(loss.item())
     assert read_log(tmp_path / "run")[0]["loss"] == pytest.approx(losses[0], rel=1e-5)
     assert losses[1] != pytest.approx(losses[0], rel=1e-4)
+    # Beside a weighted ensemble the trained member takes an equal share, the others theirs of the rest.
+    pretrained.save_policy(EnsemblePolicy(partners, weights=[3, 1]), tmp_path / "weighted_pair")
+    weighted_config = dataclasses.replace(
+        config, alongside=str(tmp_path / "weighted_pair"), export="weighted_third", run_dir=str(tmp_path / "w")
+    )
+    train.main("keep", weighted_config)
+    weighted_third = pretrained.load_policy(tmp_path / "pretrained" / "weighted_third")
+    assert weighted_third.weights == pytest.approx((0.5, 1 / 6, 1 / 3))
+    assert weighted_third.training_info["weights"] == pytest.approx([0.5, 1 / 6, 1 / 3])
+
     with pytest.raises(ValueError, match="--alongside .*must agree"):
         train.main("two_objects", dataclasses.replace(config, run_dir=str(tmp_path / "x"), export=None))
     with pytest.raises(ValueError, match="would overwrite --alongside third"):

@@ -58,6 +58,9 @@ def test_an_ensemble_is_named_by_its_members(tmp_path):
     result = {"policy": "keep", "policy_training": {"ensemble_of": ["keep_a", "keep_b"]}, "steps_600": summary}
     (tmp_path / "keep" / "metrics.json").write_text(json.dumps(result))
     assert "| keep (outputs of keep_a and keep_b averaged) |" in results_table.table(tmp_path)
+    weighted = {**result, "policy_training": {"ensemble_of": ["keep_a", "keep_b"], "weights": [0.75, 0.25]}}
+    (tmp_path / "keep" / "metrics.json").write_text(json.dumps(weighted))
+    assert "| keep (outputs of keep_a and keep_b averaged (shares 0.75, 0.25)) |" in results_table.table(tmp_path)
 
 
 def test_corrupt_metrics_file_is_a_clear_error(tmp_path):
