@@ -13,9 +13,10 @@ the members' mean, so its memory of the flow is wrong in an ensemble; with `--sh
 follow the mean instead (on keep it changed little: models/EXPERIMENTS.md, "keep_traces further").
 
 `--weights` gives each member its share of the outputs (normalised to sum to 1; by default equal shares), so a
-member weighs half beside three others without being listed three times, and without three times its run time:
+member weighs half beside three others without being listed three times, and without three times its run time
+(two_objects_bag3w in models/EXPERIMENTS.md):
 
-    fluid-streams ensemble --policies two_objects_flow a b c --weights 3 1 1 1 --export two_objects_bag3
+    fluid-streams ensemble --policies keep_bptt240_more models/pretrained/keep/member_1 --weights 2 3 --export keep_w23
 
 A saved ensemble is a directory with one sub-directory per member, each a policy as models.pretrained saves it.
 """
@@ -30,7 +31,7 @@ from torch import nn
 
 
 class EnsemblePolicy(nn.Module):
-    """policy(positions, velocities, goals, h) -> (mean of the members' outputs, h), one control step.
+    """policy(positions, velocities, goals, h) -> (mean of the members' outputs, weighted if so, h), one step.
 
     shared_traces: every member's output traces follow the mean the emitters get, not its own outputs.
     weights: one per member, > 0, the members' shares of the mean once divided by their sum; None or all equal:
