@@ -139,8 +139,6 @@ def main(policies: list[str], export: str, shared_traces: bool = False, weights:
             raise ValueError(f"policy '{name}' is an ensemble already; name its members instead")
     ensemble = EnsemblePolicy(members, shared_traces, weights)
     ensemble.training_info = {"ensemble_of": list(policies)}
-    if ensemble.weights is not None:
-        ensemble.training_info["weights"] = list(ensemble.weights)
     pretrained.save_policy(ensemble, target, ensemble.training_info)
     shared = ", their output traces following the mean" if shared_traces else ""
     shares = f" with shares {', '.join(f'{w:.3g}' for w in ensemble.weights)}" if ensemble.weights else ""

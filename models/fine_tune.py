@@ -61,10 +61,7 @@ def export_policy(shipped: torch.nn.Module, directory: pathlib.Path, training: d
     trained.training_info = training
     member = f"{directory.name}/member_{len(shipped.members) - 1}"
     names = [*shipped.partner_names, f"a policy trained alongside them ({member})"]
-    record = {"ensemble_of": names, "sim": training["sim"]}
-    if shipped.weights is not None:
-        record["weights"] = list(shipped.weights)
-    pretrained.save_policy(shipped, directory, record)
+    pretrained.save_policy(shipped, directory, {"ensemble_of": names, "sim": training["sim"]})
 
 
 def start_from(policy: RecurrentConvController, init_from: str, controller: ControllerConfig) -> None:

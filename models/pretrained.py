@@ -87,6 +87,8 @@ def _load_ensemble(directory: pathlib.Path, data: dict, device) -> EnsemblePolic
     except ValueError as err:
         raise ValueError(f"{config_path}: {err}") from err
     ensemble.training_info = {**data.get("training", {}), "sim": members[0].training_info.get("sim")}
+    if ensemble.weights is not None:  # for the record an evaluation keeps (metrics.json, "policy_training")
+        ensemble.training_info["weights"] = list(ensemble.weights)
     return ensemble.eval()
 
 

@@ -174,8 +174,8 @@ def test_the_command_saves_an_ensemble_and_refuses_to_nest_one(tmp_path, monkeyp
 
 
 def test_weights_share_the_outputs_as_listing_a_member_several_times_does():
-    # The bag of session 59: one member listed three times beside three others is the ensemble weighted 3:1:1:1,
-    # at four members' cost instead of six.
+    # As two_objects_bag3 and two_objects_bag3w (models/EXPERIMENTS.md): one member listed three times beside
+    # three others is the ensemble weighted 3:1:1:1, at four members' cost instead of six.
     members = [_controller(seed) for seed in range(4)]
     weighted = EnsemblePolicy(members, weights=[3, 1, 1, 1])
     assert weighted.weights == (0.5, 1 / 6, 1 / 6, 1 / 6)
