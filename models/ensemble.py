@@ -118,6 +118,11 @@ def normalised_weights(weights: list[float] | None, members: int) -> tuple[float
     return tuple(w / total for w in weights)
 
 
+def shares_text(weights) -> str:
+    """An ensemble's normalised weights as printed and tabled: "0.5, 0.167, 0.333"."""
+    return ", ".join(f"{w:.3g}" for w in weights)
+
+
 def main(policies: list[str], export: str, shared_traces: bool = False, weights: list[float] | None = None) -> None:
     """Save the output ensemble of `policies` as models/pretrained/<export>/.
 
@@ -141,7 +146,7 @@ def main(policies: list[str], export: str, shared_traces: bool = False, weights:
     ensemble.training_info = {"ensemble_of": list(policies)}
     pretrained.save_policy(ensemble, target, ensemble.training_info)
     shared = ", their output traces following the mean" if shared_traces else ""
-    shares = f" with shares {', '.join(f'{w:.3g}' for w in ensemble.weights)}" if ensemble.weights else ""
+    shares = f" with shares {shares_text(ensemble.weights)}" if ensemble.weights else ""
     print(f"saved {export}: the outputs of {', '.join(policies)} averaged{shares}{shared}")
 
 

@@ -14,6 +14,7 @@ import json
 import pathlib
 
 from models.compare import wilson_interval
+from models.ensemble import shares_text
 from models.evaluate import RESULTS_DIR
 
 PAPER = {
@@ -124,7 +125,7 @@ def table(results_dir: pathlib.Path = RESULTS_DIR, steps: int = 600, long_steps:
         if training.get("ensemble_of"):
             iterations = "outputs of " + " and ".join(training["ensemble_of"]) + " averaged"
             if training.get("weights"):
-                iterations += " (shares " + ", ".join(f"{w:.3g}" for w in training["weights"]) + ")"
+                iterations += f" (shares {shares_text(training['weights'])})"
         reach = result.get("emitter_reach")  # absent from metrics written before it existed
         if reach and reach[0] > 0:
             iterations = f"{iterations}; emitters gated off beyond {reach[0] + reach[1] / 2:g} units of the sphere"
