@@ -87,6 +87,26 @@ def path_excess_percent(positions: torch.Tensor, min_straight: float = 1.0) -> t
     return torch.where(straight >= min_straight, excess, torch.full_like(excess, math.nan))
 
 
+def _steps_before_arrival(positions: torch.Tensor, goals: torch.Tensor, radius: float):
+    """(arrived [B, K] bool, arrival [B, K] step index, before [B, T, K] bool): whether and at which step each
+    sphere first comes within `radius` of its goal (0 if never), and which of its steps lie before that."""
+    near = distances(positions, goals) < radius  # [B, T+1, K]
+    arrived = near.any(dim=1)  # [B, K]
+    arrival = near.double().argmax(dim=1)  # [B, K]: the first step within radius (0 if never)
+    steps = torch.arange(positions.shape[1] - 1, device=positions.device)
+    return arrived, arrival, steps[None, :, None] < arrival[:, None]
+
+
+def sampled_every(positions: torch.Tensor, every: int) -> torch.Tensor:
+    """positions [B, T+1, K, 3] kept at every `every`-th step and at the last: the path as frames recorded that
+    often would show it."""
+    if every < 1:
+        raise ValueError(f"every must be >= 1, got {every}")
+    last = positions.shape[1] - 1
+    kept = list(range(0, last, every)) + [last]
+    return positions[:, kept]
+
+
 def path_split_at_arrival(
     positions: torch.Tensor, goals: torch.Tensor, radius: float = WITHIN, min_straight: float = 1.0
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -98,10 +118,7 @@ def path_split_at_arrival(
     domain units. Both are NaN for a sphere that never comes within `radius`.
     """
     steps = (positions[:, 1:] - positions[:, :-1]).norm(dim=-1)  # [B, T, K]
-    near = distances(positions, goals) < radius  # [B, T+1, K]
-    arrived = near.any(dim=1)  # [B, K]
-    arrival = near.double().argmax(dim=1)  # [B, K]: the first step within radius (0 if never)
-    before = torch.arange(steps.shape[1], device=steps.device)[None, :, None] < arrival[:, None]  # [B, T, K]
+    arrived, arrival, before = _steps_before_arrival(positions, goals, radius)
     approach = (steps * before).sum(dim=1)
     after = (steps * ~before).sum(dim=1)
     index = arrival[:, None, :, None].expand(-1, 1, -1, 3)  # [B, 1, K, 3]
@@ -109,6 +126,21 @@ def path_split_at_arrival(
     excess = 100.0 * (approach / straight.clamp_min(1e-12) - 1.0)
     nan = torch.full_like(excess, math.nan)
     return torch.where(arrived & (straight >= min_straight), excess, nan), torch.where(arrived, after, nan)
+
+
+def path_after_arrival_by_axis(
+    positions: torch.Tensor, goals: torch.Tensor, radius: float = WITHIN
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(horizontal, vertical), each [B, K]: the path travelled from the first step within `radius` of the goal to
+    the end, in the xy plane and along z (domain units; NaN for a sphere that never arrives). Tells a hover's
+    drift across from its bobbing up and down; the two add up to more than path_split_at_arrival's length."""
+    moves = positions[:, 1:] - positions[:, :-1]  # [B, T, K, 3]
+    arrived, _, before = _steps_before_arrival(positions, goals, radius)
+    after = (~before).double()
+    horizontal = (moves[..., :2].norm(dim=-1) * after).sum(dim=1)
+    vertical = (moves[..., 2].abs() * after).sum(dim=1)
+    nan = torch.full_like(horizontal, math.nan)
+    return torch.where(arrived, horizontal, nan), torch.where(arrived, vertical, nan)
 
 
 def emitted_volume(outputs: torch.Tensor) -> torch.Tensor:

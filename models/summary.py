@@ -75,6 +75,14 @@ def summarise(
         approach_excess, after_arrival = metrics.path_split_at_arrival(positions, goals)
         summary["approach_excess_percent"] = _stats(approach_excess.flatten())
         summary["path_after_arrival"] = _stats(after_arrival.flatten())
+        horizontal, vertical = metrics.path_after_arrival_by_axis(positions, goals)
+        summary["path_after_arrival_horizontal"] = _stats(horizontal.flatten())
+        summary["path_after_arrival_vertical"] = _stats(vertical.flatten())
+        # The paper's paths may be recorded frames, not steps: does the excess outlast a coarser sampling?
+        summary["path_excess_percent_sampled_every"] = {
+            str(every): _stats(metrics.path_excess_percent(metrics.sampled_every(positions, every)).flatten())
+            for every in (10, 50)
+        }
         if one_sphere:
             summary["final_distance_by_trip_length"] = breakdowns.final_distance_by_trip_length(positions, goals)
             summary["farthest_episodes"] = breakdowns.farthest_episodes(positions, goals, ids)

@@ -39,6 +39,25 @@ def test_path_excess_splits_into_the_approach_and_the_motion_after_arrival():
     assert math.isnan(approach_excess.item()) and after_arrival.item() == pytest.approx(1.0)
 
 
+def test_path_after_arrival_splits_into_drift_and_bobbing():
+    goal = torch.tensor([[[10.0, 0.0, 10.0]]], dtype=torch.float64)
+    # Straight in to 4 units (arrival at step 2), then 1 across, 2 up, and 1 across with 1 down together.
+    traj = path([0, 0, 10], [3, 0, 10], [6, 0, 10], [6, 1, 10], [6, 1, 12], [6, 0, 11])
+    horizontal, vertical = metrics.path_after_arrival_by_axis(traj, goal)
+    assert horizontal.item() == pytest.approx(2.0) and vertical.item() == pytest.approx(3.0)
+    never = path([0, 0, 10], [1, 0, 10])
+    assert all(math.isnan(v.item()) for v in metrics.path_after_arrival_by_axis(never, goal))
+
+
+def test_sampling_a_path_coarser_keeps_its_ends_and_drops_its_zigzag():
+    zigzag = path([0, 0, 10], [1, 1, 10], [2, 0, 10], [3, 1, 10], [4, 0, 10])
+    assert metrics.path_excess_percent(zigzag).item() == pytest.approx(100 * (math.sqrt(2) - 1))
+    assert metrics.path_excess_percent(metrics.sampled_every(zigzag, 2)).item() == pytest.approx(0.0)
+    assert metrics.sampled_every(zigzag, 3)[0, :, 0, 0].tolist() == [0.0, 3.0, 4.0]  # the last step is kept
+    with pytest.raises(ValueError, match="every must be >= 1"):
+        metrics.sampled_every(zigzag, 0)
+
+
 def test_final_and_max_distance():
     goal = torch.tensor([[[3.0, 4.0, 10.0]]], dtype=torch.float64)
     traj = path([0, 0, 10], [3, 4, 22], [3, 4, 13])
@@ -77,6 +96,9 @@ def test_summaries():
     assert move["path_excess_percent"]["median"] == pytest.approx(100 * (42 / 30 - 1) / 2)
     assert move["approach_excess_percent"]["median"] == 0.0  # both go straight in; episode 2 strays after
     assert move["path_after_arrival"]["mean"] == pytest.approx(12.0 / 2)
+    assert move["path_after_arrival_horizontal"]["mean"] == pytest.approx(12.0 / 2)
+    assert move["path_after_arrival_vertical"]["mean"] == 0.0
+    assert move["path_excess_percent_sampled_every"]["10"]["median"] == pytest.approx(0.0)  # first and last only
     assert move["final_distance"]["p90"] == 0.0 and move["steps"] == 3
     assert move["median_distance_by_step"] == {"0": 30.0, "3": 0.0}  # every 50 steps and the last
     assert metrics.median_distance_by_step(positions, goals, every=2) == {"0": 30.0, "2": 3.0, "3": 0.0}
