@@ -14,6 +14,11 @@ to its goal (x, y, z, domain units) averaged exponentially over about tau steps,
 is seen on the sphere's footprint, like the error maps, through a third convolution that starts at zero. A
 policy that sees only the present error holds a hovering sphere with an offset (the held spheres sag) and
 answers a slow drift late; the averaged error is what a controller's integral term acts on.
+With velocity_changes, the hidden state carries last each sphere's velocity at the step before and whether
+there was one; the change since then (x, y, z, units per time per step), squashed by tanh at
+scales.velocity_change_scale, is seen on the sphere's footprint through a fourth convolution that starts at
+zero. It is the fluid's push on the sphere (with gravity), which the velocity shows only once it has acted for
+a while: a hover is buffeted by a flow the policy cannot see, and this is where the flow first shows.
 The controller sees only the spheres' state, never the fluid, so one trained at one grid resolution can drive a
 simulation at another.
 """
@@ -52,6 +57,9 @@ class ControllerConfig:
     # time constants (control steps) of the exponential averages of each sphere's error to its goal that it
     # sees as well, carried in its hidden state; (): none
     error_averages: tuple[float, ...] = ()
+    # each sphere's change of velocity since the step before as a further input, its last velocity carried in
+    # the hidden state
+    velocity_changes: bool = False
     scales: FeatureScales = dataclasses.field(default_factory=FeatureScales)  # observation geometry/scales
 
     def __post_init__(self) -> None:
@@ -93,9 +101,16 @@ class ControllerConfig:
         return 3 * self.num_spheres * len(self.error_averages)
 
     @property
+    def change_channels(self) -> int:
+        """Hidden-state channels of the velocity changes: each sphere's last velocity (x, y, z), then 1 once
+        there is one."""
+        return 3 * self.num_spheres + 1 if self.velocity_changes else 0
+
+    @property
     def state_channels(self) -> int:
-        """Channels of the hidden state as the policy passes it on: M_h, one per output trace, the error averages."""
-        return self.hidden_channels + len(self.output_traces) + self.average_channels
+        """Channels of the hidden state as the policy passes it on: M_h, one per output trace, the error averages,
+        the last velocities."""
+        return self.hidden_channels + len(self.output_traces) + self.average_channels + self.change_channels
 
 
 class ConvBlock(nn.Module):
@@ -139,6 +154,10 @@ class RecurrentConvController(nn.Module):
             nn.init.zeros_(self.average_stem.weight)
             nn.init.zeros_(self.average_stem.bias)
             self.register_buffer("average_rates", 1.0 / torch.tensor(c.error_averages), persistent=False)
+        if c.velocity_changes:
+            self.change_stem = nn.Conv2d(3 * c.num_spheres, c.feature_channels, 3, padding=1)
+            nn.init.zeros_(self.change_stem.weight)
+            nn.init.zeros_(self.change_stem.bias)
         self.blocks = nn.ModuleList(ConvBlock(c.feature_channels, c.norm_groups) for _ in range(c.depth))
         self.out_norm = nn.GroupNorm(c.norm_groups, c.feature_channels)
         self.emitter_head = nn.Conv2d(c.feature_channels, 1, kernel_size=1)
@@ -146,13 +165,13 @@ class RecurrentConvController(nn.Module):
         self.hidden_dropout = nn.Dropout(c.dropout)
 
     def take_over(self, source: RecurrentConvController) -> None:
-        """Take over the weights of a policy with fewer residual blocks, or without the error maps, output traces
-        or error averages, and otherwise the same weight shapes.
+        """Take over the weights of a policy with fewer residual blocks, or without the error maps, output traces,
+        error averages or velocity changes, and otherwise the same weight shapes.
 
         The blocks beyond the source's come after them with their convolutions zeroed, so each is the identity,
-        and the error maps', the traces' and the averages' convolutions start at zero: this policy gives the
-        source's outputs until training moves them, so a deeper policy (each block sees one tile further), or one
-        that sees more, can be fine-tuned from a trained one instead of trained from scratch.
+        and the error maps', the traces', the averages' and the velocity changes' convolutions start at zero: this
+        policy gives the source's outputs until training moves them, so a deeper policy (each block sees one tile
+        further), or one that sees more, can be fine-tuned from a trained one instead of trained from scratch.
         """
         if source.config.depth > self.config.depth:
             raise ValueError(f"source has {source.config.depth} blocks, more than this policy's {self.config.depth}")
@@ -166,6 +185,8 @@ class RecurrentConvController(nn.Module):
             raise ValueError(
                 f"source sees error averages {source.config.error_averages}, this policy {self.config.error_averages}"
             )
+        if source.config.velocity_changes and not self.config.velocity_changes:
+            raise ValueError("source sees the velocity changes and this policy does not")
         for block in self.blocks[source.config.depth :]:
             nn.init.zeros_(block.conv.weight)
             nn.init.zeros_(block.conv.bias)
@@ -175,7 +196,7 @@ class RecurrentConvController(nn.Module):
 
     def initial_hidden(self, batch_size: int, device=None, dtype=None) -> torch.Tensor:
         """h_0: [batch_size, state_channels, G, G], every element 1/sqrt(M_h), the traces' 0 (nothing emitted),
-        the error averages' 0 (no error seen)."""
+        the error averages' 0 (no error seen), the last velocities' 0 (none seen yet)."""
         param = self.stem.weight
         c = self.config
         g = c.scales.grid
@@ -212,7 +233,7 @@ class RecurrentConvController(nn.Module):
         )  # [B, 7K (+ 5K), G, G]
         seen = MAPS_PER_SPHERE * c.num_spheres
         maps, errors = maps[:, :seen], maps[:, seen:]  # [B, 7K, G, G], [B, 5K or 0, G, G]
-        h, traces, averages = self._state_parts(h)
+        h, traces, averages, last = self._state_parts(h)
         x = torch.cat([maps, self.hidden_dropout(h)], dim=1)  # [B, 7K + M_h, G, G]
         x = self.stem(self.input_norm(x))  # [B, M_theta, G, G]
         if c.error_maps:
@@ -223,6 +244,11 @@ class RecurrentConvController(nn.Module):
             averages = self._averaged_errors(averages, positions, goals)  # [B, 3Kn, G, G]
             masks = maps[:, ::MAPS_PER_SPHERE]  # [B, K, G, G]: each sphere's maps begin with its footprint mask
             x = x + self.average_stem(self._averages_on_footprints(averages, masks))
+        if c.velocity_changes:
+            changes, last = self._velocity_changes(last, velocities)  # [B, 3K], [B, 3K + 1, G, G]
+            masks = maps[:, ::MAPS_PER_SPHERE]  # [B, K, G, G]
+            squashed = torch.tanh(changes / c.scales.velocity_change_scale).view(*masks.shape[:2], 3, 1, 1)
+            x = x + self.change_stem((squashed * masks[:, :, None]).flatten(1, 2))  # seen: [B, 3K, G, G]
         for block in self.blocks:
             x = block(x)
         x = torch.relu(self.out_norm(x))
@@ -235,7 +261,7 @@ class RecurrentConvController(nn.Module):
         if c.output_traces:
             rates = self.trace_rates.to(traces.dtype)[:, None, None]  # [traces, 1, 1]
             traces = traces + rates * (outputs.unsqueeze(1) - traces)  # [B, traces, G, G]
-        return outputs, torch.cat([h, traces, averages], dim=1)
+        return outputs, torch.cat([h, traces, averages, last], dim=1)
 
     def shifted_traces(self, h: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
         """h as forward returned it ([B, state_channels, G, G]), its output traces moved as if the emitters had
@@ -244,14 +270,26 @@ class RecurrentConvController(nn.Module):
         c = self.config
         if not c.output_traces:
             return h
-        h, traces, averages = self._state_parts(h)
+        h, traces, averages, last = self._state_parts(h)
         rates = self.trace_rates.to(traces.dtype)[:, None, None]  # [traces, 1, 1]
-        return torch.cat([h, traces + rates * shift.unsqueeze(1), averages], dim=1)
+        return torch.cat([h, traces + rates * shift.unsqueeze(1), averages, last], dim=1)
 
-    def _state_parts(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """The passed-on state [B, state_channels, G, G] -> hidden state, output traces, error averages."""
+    def _state_parts(self, h: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """The passed-on state [B, state_channels, G, G] -> hidden state, output traces, error averages, last
+        velocities."""
         c = self.config
-        return h.split([c.hidden_channels, len(c.output_traces), c.average_channels], dim=1)
+        return h.split([c.hidden_channels, len(c.output_traces), c.average_channels, c.change_channels], dim=1)
+
+    def _velocity_changes(self, last: torch.Tensor, velocities: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(changes [B, 3K], next [B, 3K + 1, G, G]): each sphere's velocity minus the last one held in `last`
+        (maps of one value; 0 at the first step, when there is none), and the state holding the present one."""
+        param = self.stem.weight
+        now = velocities.to(param.device, param.dtype).flatten(1)  # [B, 3K]
+        held = last[..., 0, 0]  # [B, 3K + 1]: the last velocities, then whether there are any
+        changes = (now - held[:, :-1]) * held[:, -1:]
+        b, g = last.shape[0], last.shape[-1]
+        state = torch.cat([now, torch.ones_like(held[:, -1:])], dim=1)
+        return changes, state.view(b, -1, 1, 1).expand(b, -1, g, g)
 
     def _averaged_errors(self, averages: torch.Tensor, positions: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
         """The error averages [B, 3Kn, G, G] (channel (tau, sphere, axis), each map one value) moved towards the

@@ -43,6 +43,10 @@ class FeatureScales:
     # the controller's error averages (ControllerConfig.error_averages) are divided by this (domain units): a held
     # sphere's lasting offset is a unit or less
     error_average_scale: float = 2.0
+    # the controller's velocity changes (ControllerConfig.velocity_changes) are divided by this (units per time,
+    # per step): within 5 units of its goal a sphere under the shipped move changes its velocity by 0.0015 from
+    # step to step in the median, 0.007 at p90 (its 600-step evaluation's positions, differenced twice)
+    velocity_change_scale: float = 0.005
 
     @property
     def tile(self) -> float:

@@ -22,6 +22,7 @@ OBSERVATION_GAINS = (
     "error_scale",
     "error_speed_scale",
     "error_average_scale",
+    "velocity_change_scale",
 )
 # Controller fields no weight depends on, which a fine-tune may change as well.
 WEIGHTLESS_FIELDS = ("dropout", "emitter_reach", "emitter_reach_ramp")
@@ -77,12 +78,13 @@ def start_from(policy: RecurrentConvController, init_from: str, controller: Cont
         error_maps=source.config.error_maps or controller.error_maps,
         output_traces=source.config.output_traces or controller.output_traces,
         error_averages=source.config.error_averages or controller.error_averages,
+        velocity_changes=source.config.velocity_changes or controller.velocity_changes,
     )
     if with_changeable_fields(grown, controller) != controller:
         changeable = ", ".join(OBSERVATION_GAINS + WEIGHTLESS_FIELDS)
         raise ValueError(
             f"--init-from {init_from}: its controller config {source.config} differs from "
             f"this run's {controller} (only {changeable} may differ, depth may grow and the error maps, "
-            "output traces and error averages may be switched on)"
+            "output traces, error averages and velocity changes may be switched on)"
         )
     policy.take_over(source)

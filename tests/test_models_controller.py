@@ -105,7 +105,12 @@ def test_output_traces_are_exponential_averages_of_the_outputs_carried_after_the
 
 
 @pytest.mark.parametrize(
-    "memory, layer", [({"output_traces": (10.0,)}, "trace_stem"), ({"error_averages": (10.0,)}, "average_stem")]
+    "memory, layer",
+    [
+        ({"output_traces": (10.0,)}, "trace_stem"),
+        ({"error_averages": (10.0,)}, "average_stem"),
+        ({"velocity_changes": True}, "change_stem"),
+    ],
 )
 def test_a_memory_taken_on_starts_unseen(memory, layer):
     # Its convolution starts at zero: the policy steps as the same weights without it do, until it learns.
@@ -120,6 +125,7 @@ def test_a_memory_taken_on_starts_unseen(memory, layer):
         torch.testing.assert_close(u_seeing, u_blind)
         torch.testing.assert_close(seeing_h[:, :16], blind_h)
     torch.nn.init.normal_(getattr(seeing, layer).weight, std=0.1)
+    v = v * 1.5  # a change of velocity, for the policy that sees those
     assert not torch.allclose(seeing(x, v, g, seeing_h)[0], blind(x, v, g, blind_h)[0])
 
 
@@ -165,6 +171,28 @@ def test_error_averages_in_the_config():
         make(error_averages=(25.0,))(*inputs(1, 1), make().initial_hidden(1))
 
 
+def test_velocity_changes_are_the_change_since_the_step_before_seen_on_the_footprint():
+    policy = make(2, error_averages=(4.0,), velocity_changes=True).eval()
+    assert policy.config.state_channels == 16 + 6 + 2 * 3 + 1
+    h = policy.initial_hidden(3)
+    x, v, g = inputs(3, 2)
+    changes, state = policy._velocity_changes(h[:, 22:], v)
+    assert (changes == 0).all()  # no velocity before the first step: no change seen
+    _, h = policy(x, v, g, h)
+    torch.testing.assert_close(h[:, 22:], state)
+    assert (h[:, 22:] == h[:, 22:, :1, :1]).all() and (h[:, -1] == 1).all()
+    torch.testing.assert_close(h[:, 22:28, 0, 0], v.flatten(1))  # the velocity at this step, held for the next
+    faster = v + torch.tensor([0.01, -0.02, 0.03])
+    changes, _ = policy._velocity_changes(h[:, 22:], faster)
+    torch.testing.assert_close(changes, (faster - v).flatten(1))
+    torch.nn.init.normal_(policy.change_stem.weight, std=1.0)  # once its convolution has weights, it acts
+    assert not torch.allclose(policy(x, faster, g, h)[0], policy(x, v, g, h)[0])
+    config = ControllerConfig(velocity_changes=True)
+    assert ControllerConfig.from_dict(config.to_dict()) == config
+    with pytest.raises(ValueError, match="sees the velocity changes"):
+        make().take_over(make(velocity_changes=True))
+
+
 def test_output_traces_in_the_config():
     config = ControllerConfig(output_traces=(25.0, 100.0))
     assert ControllerConfig.from_dict(config.to_dict()) == config  # JSON's list back to a tuple
@@ -179,7 +207,8 @@ def test_output_traces_in_the_config():
 
 
 @pytest.mark.parametrize(
-    "options", [{}, {"error_maps": True, "output_traces": (25.0, 100.0), "error_averages": (50.0,)}]
+    "options",
+    [{}, {"error_maps": True, "output_traces": (25.0, 100.0), "error_averages": (50.0,), "velocity_changes": True}],
 )
 def test_policy_is_one_graph_for_torch_compile(options):
     # train / eval --compile-policy compile the policy whole: a graph break would cost it most of its speed-up
