@@ -233,6 +233,7 @@ class RecurrentConvController(nn.Module):
         )  # [B, 7K (+ 5K), G, G]
         seen = MAPS_PER_SPHERE * c.num_spheres
         maps, errors = maps[:, :seen], maps[:, seen:]  # [B, 7K, G, G], [B, 5K or 0, G, G]
+        masks = maps[:, ::MAPS_PER_SPHERE]  # [B, K, G, G]: each sphere's maps begin with its footprint mask
         h, traces, averages, last = self._state_parts(h)
         x = torch.cat([maps, self.hidden_dropout(h)], dim=1)  # [B, 7K + M_h, G, G]
         x = self.stem(self.input_norm(x))  # [B, M_theta, G, G]
@@ -242,11 +243,9 @@ class RecurrentConvController(nn.Module):
             x = x + self.trace_stem(traces)
         if c.error_averages:
             averages = self._averaged_errors(averages, positions, goals)  # [B, 3Kn, G, G]
-            masks = maps[:, ::MAPS_PER_SPHERE]  # [B, K, G, G]: each sphere's maps begin with its footprint mask
             x = x + self.average_stem(self._averages_on_footprints(averages, masks))
         if c.velocity_changes:
             changes, last = self._velocity_changes(last, velocities)  # [B, 3K], [B, 3K + 1, G, G]
-            masks = maps[:, ::MAPS_PER_SPHERE]  # [B, K, G, G]
             squashed = torch.tanh(changes / c.scales.velocity_change_scale).view(*masks.shape[:2], 3, 1, 1)
             x = x + self.change_stem((squashed * masks[:, :, None]).flatten(1, 2))  # seen: [B, 3K, G, G]
         for block in self.blocks:

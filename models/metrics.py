@@ -133,7 +133,7 @@ def path_after_arrival_by_axis(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """(horizontal, vertical), each [B, K]: the path travelled from the first step within `radius` of the goal to
     the end, in the xy plane and along z (domain units; NaN for a sphere that never arrives). Tells a hover's
-    drift across from its bobbing up and down; the two add up to more than path_split_at_arrival's length."""
+    drift across from its bobbing up and down; the two add up to at least path_split_at_arrival's length."""
     moves = positions[:, 1:] - positions[:, :-1]  # [B, T, K, 3]
     arrived, _, before = _steps_before_arrival(positions, goals, radius)
     after = (~before).double()
