@@ -243,11 +243,10 @@ class RecurrentConvController(nn.Module):
             x = x + self.trace_stem(traces)
         if c.error_averages:
             averages = self._averaged_errors(averages, positions, goals)  # [B, 3Kn, G, G]
-            x = x + self.average_stem(self._averages_on_footprints(averages, masks))
+            x = x + self.average_stem(self._on_footprints(averages[..., 0, 0], masks, c.scales.error_average_scale))
         if c.velocity_changes:
             changes, last = self._velocity_changes(last, velocities)  # [B, 3K], [B, 3K + 1, G, G]
-            squashed = torch.tanh(changes / c.scales.velocity_change_scale).view(*masks.shape[:2], 3, 1, 1)
-            x = x + self.change_stem((squashed * masks[:, :, None]).flatten(1, 2))  # seen: [B, 3K, G, G]
+            x = x + self.change_stem(self._on_footprints(changes, masks, c.scales.velocity_change_scale))
         for block in self.blocks:
             x = block(x)
         x = torch.relu(self.out_norm(x))
@@ -301,10 +300,10 @@ class RecurrentConvController(nn.Module):
         now = now + rates[:, None] * (error[:, None] - now)
         return now.reshape(b, -1, 1, 1).expand(b, averages.shape[1], g, g)
 
-    def _averages_on_footprints(self, averages: torch.Tensor, masks: torch.Tensor) -> torch.Tensor:
-        """What the policy sees of the averages [B, 3Kn, G, G]: each sphere's, squashed by tanh at
-        scales.error_average_scale, on that sphere's footprint mask (masks [B, K, G, G], models.features)."""
-        c = self.config
-        b, g = averages.shape[0], averages.shape[-1]
-        squashed = torch.tanh(averages / c.scales.error_average_scale).view(b, -1, c.num_spheres, 3, g, g)
+    @staticmethod
+    def _on_footprints(values: torch.Tensor, masks: torch.Tensor, scale: float) -> torch.Tensor:
+        """What the policy sees of per-sphere vectors, values [B, 3Kn] (channel (n, sphere, axis)): each squashed
+        by tanh at `scale` on its sphere's footprint mask (masks [B, K, G, G], models.features), [B, 3Kn, G, G]."""
+        b, k, g = values.shape[0], masks.shape[1], masks.shape[-1]
+        squashed = torch.tanh(values / scale).view(b, -1, k, 3, 1, 1)
         return (squashed * masks[:, None, :, None]).view(b, -1, g, g)

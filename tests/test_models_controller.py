@@ -153,7 +153,8 @@ def test_error_averages_are_seen_on_the_footprint_only():
     for _ in range(3):
         _, averaging_h = averaging(x, v, g, averaging_h)
     mask = footprint_mask(x[..., :2], averaging.config.scales)  # [B, 1, G, G]
-    seen = averaging._averages_on_footprints(averaging_h[:, 16:], mask)  # [B, 3, G, G]
+    scale = averaging.config.scales.error_average_scale
+    seen = averaging._on_footprints(averaging_h[:, 16:, 0, 0], mask, scale)  # [B, 3, G, G]
     assert ((seen != 0) == (mask != 0)).all()  # nowhere off the sphere's footprint
     squashed = torch.tanh(averaging_h[:, 16:, 0, 0] / averaging.config.scales.error_average_scale)  # [B, 3]
     torch.testing.assert_close(seen, squashed[..., None, None] * mask)
