@@ -31,7 +31,14 @@ import math
 import torch
 from torch import nn
 
-from models.features import ERROR_MAPS_PER_SPHERE, MAPS_PER_SPHERE, FeatureScales, observation_maps, reach_gate
+from models.features import (
+    ERROR_MAPS_PER_SPHERE,
+    MAPS_PER_SPHERE,
+    FeatureScales,
+    observation_maps,
+    reach_gate,
+    reach_lift,
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,6 +56,10 @@ class ControllerConfig:
     # sphere (domain units) and off beyond, so that a policy cannot spend fluid far from the spheres; 0: no gate
     emitter_reach: float = 0.0
     emitter_reach_ramp: float = 10.0  # width of the gate's linear ramp from on to off (domain units)
+    # > 0 (with emitter_reach): the gate is lifted, every emitter free, while some sphere is farther than this
+    # from its goal (domain units; features.reach_lift), so that a long trip gets the jets it needs; 0: never
+    emitter_reach_lift: float = 0.0
+    emitter_reach_lift_ramp: float = 10.0  # width of the lift's linear ramp (domain units)
     # the 5 error maps per sphere (models.features) as a further input, through a convolution of their own
     error_maps: bool = False
     # time constants (control steps) of the exponential averages of the policy's own outputs that it sees as
@@ -72,6 +83,8 @@ class ControllerConfig:
             (0.0 < self.residual_scale <= 1.0, "residual_scale must be in (0, 1]"),
             (self.emitter_reach >= 0.0, "emitter_reach must be >= 0 (0: no gate)"),
             (self.emitter_reach_ramp > 0.0, "emitter_reach_ramp must be > 0"),
+            (self.emitter_reach_lift >= 0.0, "emitter_reach_lift must be >= 0 (0: no lift)"),
+            (self.emitter_reach_lift_ramp > 0.0, "emitter_reach_lift_ramp must be > 0"),
             (all(tau >= 1.0 for tau in self.output_traces), "every output trace's time constant must be >= 1 step"),
             (all(tau >= 1.0 for tau in self.error_averages), "every error average's time constant must be >= 1 step"),
             (
@@ -253,7 +266,12 @@ class RecurrentConvController(nn.Module):
         outputs = torch.sigmoid(self.emitter_head(x)).squeeze(1)  # [B, G, G]
         if c.emitter_reach > 0:
             positions = positions.to(param.device, param.dtype)
-            outputs = outputs * reach_gate(positions, c.scales, c.emitter_reach, c.emitter_reach_ramp)
+            gate = reach_gate(positions, c.scales, c.emitter_reach, c.emitter_reach_ramp)  # [B, G, G]
+            if c.emitter_reach_lift > 0:
+                goals = goals.to(param.device, param.dtype)
+                lift = reach_lift(positions, goals, c.emitter_reach_lift, c.emitter_reach_lift_ramp)  # [B]
+                gate = gate + (1.0 - gate) * lift[:, None, None]
+            outputs = outputs * gate
         # Scaled residual update towards a bounded target: |h| stays <= 1 however long the episode runs.
         h = h + c.residual_scale * (torch.tanh(self.hidden_head(x)) - h)  # [B, M_h, G, G]
         if c.output_traces:

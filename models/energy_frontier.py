@@ -52,8 +52,10 @@ def frontier(
         cut, ratio = against_move(summary, move_summary)
         policy = result["policy"]
         reach, ramp = result.get("emitter_reach") or (0.0, 0.0)  # absent from metrics written before it existed
+        lift, lift_ramp = result.get("emitter_reach_lift") or (0.0, 0.0)  # as emitter_reach
         if reach > 0:
-            policy = f"{policy} (reach {reach:g}, ramp {ramp:g})"
+            lifted = f", lift {lift:g}, ramp {lift_ramp:g}" if lift > 0 else ""
+            policy = f"{policy} (reach {reach:g}, ramp {ramp:g}{lifted})"
         rows.append(
             {
                 "policy": policy,

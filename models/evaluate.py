@@ -180,6 +180,8 @@ def main(
     min_goal_height: float | None = None,
     emitter_reach: float | None = None,
     emitter_reach_ramp: float | None = None,
+    emitter_reach_lift: float | None = None,
+    emitter_reach_lift_ramp: float | None = None,
     push_speed: float = 0.0,
     push_step: int = 300,
     calm_step: int | None = None,
@@ -211,6 +213,9 @@ def main(
         emitter_reach: evaluate the policy with its outputs gated at this distance from the nearest sphere
             (models.features.reach_gate: on nearer, off farther; 0: no gate); None: the policy's own setting.
         emitter_reach_ramp: the gate's ramp width; None: the policy's own.
+        emitter_reach_lift: lift the gate (every emitter free) while a sphere is farther than this from its goal
+            (models.features.reach_lift; 0: never); None: the policy's own setting.
+        emitter_reach_lift_ramp: the lift's ramp width; None: the policy's own.
         push_speed: > 0: before step `push_step` add to every sphere's velocity a push of this speed (units per
             time) in a seeded random direction (models.tasks.random_pushes): does the policy recover?
         push_step: the step of the push.
@@ -249,7 +254,7 @@ def main(
             f"policy '{policy or spec.policy}' controls {net.config.num_spheres} sphere(s), task "
             f"'{task}' has {spec.eval.num_spheres}"
         )
-    net = with_emitter_reach(net, emitter_reach, emitter_reach_ramp)
+    net = with_emitter_reach(net, emitter_reach, emitter_reach_ramp, emitter_reach_lift, emitter_reach_lift_ramp)
     if symmetrise:
         if isinstance(net, SymmetrisedPolicy):
             raise ValueError(f"policy '{policy or spec.policy}' is averaged over its symmetries already")
@@ -318,6 +323,7 @@ def main(
         "freeze_step": freeze_step,
         "pause": {"step": pause_step, "steps": pause_steps} if pause_step is not None else None,
         "emitter_reach": [net.config.emitter_reach, net.config.emitter_reach_ramp],
+        "emitter_reach_lift": [net.config.emitter_reach_lift, net.config.emitter_reach_lift_ramp],
         "wall_seconds": round(time.monotonic() - began, 1),
         "compiled": {"step": compile_step, "policy": compile_policy},
         "sim_mismatch": mismatch,

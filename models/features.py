@@ -107,6 +107,17 @@ def reach_gate(positions: torch.Tensor, scales: FeatureScales, reach: float, ram
     return torch.clamp((reach - nearest_sphere_distance(positions, scales)) / ramp + 0.5, 0.0, 1.0)
 
 
+def reach_lift(positions: torch.Tensor, goals: torch.Tensor, lift: float, ramp: float) -> torch.Tensor:
+    """[B] in [0, 1] by the largest distance D of a sphere from its goal (domain units): 0 for D <= lift - ramp / 2,
+    1 for D >= lift + ramp / 2, linear between.
+
+    positions, goals: [B, K, 3]. Lifting the reach gate by it (gate + (1 - gate) * lift) frees the far emitters
+    while a sphere has a long way to go, which the gate alone strands (models/EXPERIMENTS.md).
+    """
+    farthest = (positions - goals).norm(dim=-1).amax(dim=-1)  # [B]
+    return torch.clamp((farthest - lift) / ramp + 0.5, 0.0, 1.0)
+
+
 def observation_maps(
     positions: torch.Tensor,
     velocities: torch.Tensor,

@@ -129,6 +129,9 @@ def table(results_dir: pathlib.Path = RESULTS_DIR, steps: int = 600, long_steps:
         reach = result.get("emitter_reach")  # absent from metrics written before it existed
         if reach and reach[0] > 0:
             iterations = f"{iterations}; emitters gated off beyond {reach[0] + reach[1] / 2:g} units of the sphere"
+            lift = result.get("emitter_reach_lift")  # absent from metrics written before it existed
+            if lift and lift[0] > 0:
+                iterations += f", on while a sphere is over {lift[0] + lift[1] / 2:g} units from its goal"
         if result.get("symmetrised_over", 1) > 1:
             iterations = f"{iterations}; averaged over {result['symmetrised_over']} symmetries"
         cells = [describe(s) if s else "-" for s in (short, long)]

@@ -81,6 +81,22 @@ def test_emitter_reach_switches_off_the_tiles_far_from_every_sphere():
         ControllerConfig(emitter_reach_ramp=0.0)
 
 
+def test_a_lifted_gate_frees_every_emitter_while_a_sphere_is_far_from_its_goal():
+    x, v, g = inputs(2, 1)
+    g = x.clone()
+    g[1, 0, 0] += 60.0  # episode 1's sphere is 60 units from its goal, episode 0's at it
+    kw = dict(emitter_reach=20.0, emitter_reach_ramp=10.0)
+    free, gated, lifted = make().eval(), make(**kw).eval(), make(**kw, emitter_reach_lift=30.0).eval()
+    h = free.initial_hidden(2)
+    u_free, u_gated, u_lifted = (p(x, v, g, h)[0] for p in (free, gated, lifted))
+    assert torch.equal(u_lifted[0], u_gated[0]) and torch.allclose(u_lifted[1], u_free[1])
+    assert not torch.allclose(u_gated[1], u_free[1])
+    with pytest.raises(ValueError, match="emitter_reach_lift must be >= 0"):
+        ControllerConfig(emitter_reach_lift=-1.0)
+    with pytest.raises(ValueError, match="emitter_reach_lift_ramp must be > 0"):
+        ControllerConfig(emitter_reach_lift_ramp=0.0)
+
+
 def test_wrong_shapes_are_value_errors():
     policy = make(2)
     with pytest.raises(ValueError, match="2 sphere"):

@@ -99,9 +99,10 @@ def test_shared_traces_move_every_symmetric_copys_traces_in_its_own_frame():
 
 def test_an_emitter_reach_gates_every_member():
     pair = with_emitter_reach(
-        EnsemblePolicy([_controller(0), SymmetrisedPolicy(_controller(1), task_symmetries(1))]), 20.0
+        EnsemblePolicy([_controller(0), SymmetrisedPolicy(_controller(1), task_symmetries(1))]), 20.0, lift=30.0
     )
     assert [m.config.emitter_reach for m in pair.members] == [20.0, 20.0]
+    assert [m.config.emitter_reach_lift for m in pair.members] == [30.0, 30.0]
 
 
 def test_a_saved_ensemble_loads_with_the_same_outputs(tmp_path):

@@ -111,6 +111,10 @@ def test_emitter_reach_gates_the_evaluated_policy(policy_dir, tmp_path):
     assert gated["steps_10"]["emitted_volume_mean"] < 0.5 * plain["steps_10"]["emitted_volume_mean"]
     with pytest.raises(ValueError, match="emitter_reach must be >= 0"):
         run(policy_dir, tmp_path / "bad", long_steps=0, emitter_reach=-5.0)
+    lifted = run(policy_dir, tmp_path / "lifted", long_steps=0, emitter_reach=15.0, emitter_reach_lift=1.0)
+    assert gated["emitter_reach_lift"] == [0.0, 10.0] and lifted["emitter_reach_lift"] == [1.0, 10.0]
+    # Every episode's sphere starts more than 6 units from its goal: lifted from the start, as the free policy.
+    assert lifted["steps_10"]["emitted_volume_mean"] == pytest.approx(plain["steps_10"]["emitted_volume_mean"])
 
 
 def test_a_push_changes_the_episodes_only_from_its_step(policy_dir, tmp_path):

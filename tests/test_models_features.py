@@ -10,6 +10,7 @@ from models.features import (
     footprint_mask,
     observation_maps,
     reach_gate,
+    reach_lift,
 )
 
 SCALES = FeatureScales()
@@ -123,6 +124,17 @@ def test_reach_gate_is_on_near_the_nearest_sphere_and_off_beyond_reach():
     assert gate[2, 0] == 0 and gate[5, 4] == 0 and gate[3, 3] == 0  # 25, 25.8 and farther from both
     alone = [reach_gate(positions[:, [k]], SCALES, reach=20.0, ramp=10.0)[0] for k in range(2)]
     assert torch.equal(torch.maximum(*alone), gate)  # the nearest sphere decides
+
+
+def test_reach_lift_follows_the_sphere_farthest_from_its_goal():
+    goals = torch.tensor([[[50.0, 50.0, 30.0], [20.0, 20.0, 20.0]]], dtype=torch.float64).expand(4, 2, 3)
+    far = torch.tensor([0.0, 28.0, 33.0, 50.0], dtype=torch.float64)  # sphere 2's distance; sphere 1 at its goal
+    positions = goals.clone()
+    positions[:, 1, 0] += far
+    lift = reach_lift(positions, goals, lift=30.0, ramp=10.0)
+    assert lift.shape == (4,)
+    assert lift.tolist() == pytest.approx([0.0, 0.3, 0.8, 1.0])  # 0 up to 25, linear, 1 from 35
+    assert torch.equal(reach_lift(positions.flip(1), goals.flip(1), lift=30.0, ramp=10.0), lift)
 
 
 def test_reach_gate_is_differentiable_on_its_ramp():
