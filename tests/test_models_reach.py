@@ -44,3 +44,9 @@ def test_the_command_exports_the_gated_policy(saved):
     assert outputs[0, 7, 7] == 0 and outputs[0, 0, 0] > 0  # 106 units from the sphere: off; under it: on
     with pytest.raises(ValueError, match="exists already"):
         reach.main("source", emitter_reach=25.0, export="gated")
+    reach.main("gated", emitter_reach=25.0, emitter_reach_lift=40.0, export="lifted")
+    lifted = models.load_pretrained("lifted")
+    assert lifted.config == dataclasses.replace(loaded.config, emitter_reach_lift=40.0)
+    far_goal = x + torch.tensor([60.0, 60.0, 0.0])  # 85 units away: the gate is lifted
+    outputs, _ = lifted(x, x * 0, far_goal, lifted.initial_hidden(1))
+    assert outputs[0, 7, 7] > 0
