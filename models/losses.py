@@ -7,11 +7,13 @@ models.train (`_episode_loss`) computes, over the backpropagated window of N ste
 summed over spheres and averaged over the batch, plus the shaping terms that the flags below add. The terms with
 more to them than a line (the goal error, stillness, passing, flow energy) are functions here; the rest are
 written out in `_episode_loss`.
-`--distance-norm absolute` replaces |x - g|^2 in both distance terms by |x - g| (not in the paper; smoothed by
-DISTANCE_SMOOTHING units at the goal so that its gradient stays finite): the square's gradient fades with the
-error, so against an approach of tens of units a held sphere's wandering by a unit or two costs next to nothing,
-and that wandering is most of the shipped move's path excess (README, Results); the norm pulls as hard at one
-unit from the goal as at forty.
+`--distance-norm absolute` replaces |x - g|^2 in both distance terms by |x - g| (not in the paper; smoothed as
+sqrt(|x - g|^2 + d^2) - d, d = `--distance-smoothing`, 0.1 units by default, so that its gradient stays finite):
+the square's gradient fades with the error, so against an approach of tens of units a held sphere's wandering by
+a unit or two costs next to nothing, and that wandering is most of the shipped move's path excess (README,
+Results); the norm pulls as hard at one unit from the goal as at forty. A larger d makes the pull fade within
+about d units of the goal, as the square's does everywhere, so that a held sphere is not pulled at full strength
+back and forth across its goal.
 `--path-weight w` sets the running term's weight (not in the paper, whose w is 1): with w > 1 a window's mean
 error weighs more than its last step's, so a sphere delivered sooner scores better than one delivered at the end.
 `--energy-norm absolute` replaces the energy term by beta * sum_k sum_i u_k,i (not in the paper): the outputs
@@ -65,16 +67,15 @@ from models.metrics import LEFT_SIDE, RIGHT_SIDE
 from models.train_config import TrainConfig
 from sim.wind import uniform_wind
 
-DISTANCE_SMOOTHING = 0.1  # units: distance_norm "absolute" is sqrt(error^2 + this^2) - this
-
 
 def goal_error_term(positions: torch.Tensor, goals: torch.Tensor, cfg: TrainConfig) -> torch.Tensor:
     """[B, K]: the loss's distance term per sphere, squared_goal_error or (cfg.distance_norm "absolute") its
-    square root, smoothed at zero."""
+    square root, smoothed within about cfg.distance_smoothing units of zero."""
     squared = squared_goal_error(positions, goals, cfg)
     if cfg.distance_norm == "squared":
         return squared
-    return (squared + DISTANCE_SMOOTHING**2).sqrt() - DISTANCE_SMOOTHING
+    smoothing = cfg.distance_smoothing
+    return (squared + smoothing**2).sqrt() - smoothing
 
 
 def squared_goal_error(positions: torch.Tensor, goals: torch.Tensor, cfg: TrainConfig) -> torch.Tensor:

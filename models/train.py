@@ -346,6 +346,7 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
                             "start_pool": [cfg.start_pool, cfg.pool_share],
                             "goal_error": [cfg.goal_error, cfg.side_margin],
                             "distance_norm": cfg.distance_norm,
+                            "distance_smoothing": cfg.distance_smoothing,
                             "path_weight": cfg.path_weight,
                             "lr": cfg.lr,
                             "lr_final": cfg.lr_final,

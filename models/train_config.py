@@ -76,6 +76,8 @@ class TrainConfig:
     flow_energy: float = 0.0  # weight phi of (1/N) sum_k flow_energy_term: the flow the emitters have built
     goal_error: Literal["distance", "side"] = "distance"  # |x - g|^2 (paper), or two objects' shortfall of its side
     distance_norm: Literal["squared", "absolute"] = "squared"  # the goal error squared (paper), or its norm
+    # distance_norm "absolute": sqrt(error^2 + d^2) - d, quadratic within about d units of the goal (units)
+    distance_smoothing: float = 0.1
     side_margin: float = 5.0  # goal_error "side": a sphere counts as delivered this far past its side line, units
     path_weight: float = 1.0  # w in alpha = w / N, the running error term's weight (the paper's w = 1)
     kick_speed: float = 0.0  # > 0: push each sphere at the window's start, random direction, speed in [0, this]
@@ -113,6 +115,8 @@ class TrainConfig:
         for weight in ("side_margin", "path_weight", "smoothness", "ceiling", "flow_energy", "kick_speed"):
             if not getattr(self, weight) >= 0:  # `not >=` also refuses NaN
                 raise ValueError(f"{weight} must be >= 0, got {getattr(self, weight)}")
+        if not self.distance_smoothing > 0:
+            raise ValueError(f"distance_smoothing must be > 0, got {self.distance_smoothing}")
         for norm in ("energy_norm", "stillness_norm", "distance_norm"):
             if getattr(self, norm) not in ("squared", "absolute"):
                 raise ValueError(f"{norm} must be 'squared' or 'absolute', got '{getattr(self, norm)}'")

@@ -1,6 +1,8 @@
 """The loss terms (models.losses) and the training flags that add them: each adds what it says, where it says,
 in proportion to its weight, and a bad weight is refused."""
 
+import math
+
 import pytest
 import torch
 from helpers import TINY, shaped_loss
@@ -139,7 +141,7 @@ def test_absolute_distance_norm_pulls_as_hard_near_the_goal_as_far_from_it():
     goals = torch.zeros(1, 2, 3)
     positions = torch.tensor([[[3.0, 4.0, 0.0], [0.0, 0.0, 0.0]]], requires_grad=True)
     absolute = losses.goal_error_term(positions, goals, train.TrainConfig(distance_norm="absolute"))
-    assert absolute[0, 0].item() == pytest.approx(5.0, abs=losses.DISTANCE_SMOOTHING)
+    assert absolute[0, 0].item() == pytest.approx(5.0, abs=train.TrainConfig().distance_smoothing)
     assert absolute[0, 1].item() == 0.0
     (gradient,) = torch.autograd.grad(absolute.sum(), positions)
     assert gradient[0, 0].norm().item() == pytest.approx(1.0, rel=1e-3)  # the square's would be 10
@@ -149,6 +151,20 @@ def test_absolute_distance_norm_pulls_as_hard_near_the_goal_as_far_from_it():
     assert shaped_loss("move", distance_norm="absolute") < shaped_loss("move") / 5
     with pytest.raises(ValueError, match="distance_norm must be 'squared' or 'absolute'"):
         train.main("move", train.TrainConfig(distance_norm="cubed", **TINY))
+
+
+def test_distance_smoothing_fades_the_pull_near_the_goal_only():
+    goals = torch.zeros(1, 2, 3)
+    positions = torch.tensor([[[0.5, 0.0, 0.0], [30.0, 40.0, 0.0]]], requires_grad=True)
+    smooth = losses.goal_error_term(
+        positions, goals, train.TrainConfig(distance_norm="absolute", distance_smoothing=2.0)
+    )
+    (gradient,) = torch.autograd.grad(smooth.sum(), positions)
+    assert gradient[0, 0].norm().item() == pytest.approx(0.5 / math.hypot(0.5, 2.0))  # 0.24: half a unit off
+    assert gradient[0, 1].norm().item() == pytest.approx(1.0, rel=1e-3)  # 50 units off: the norm's full pull
+    assert smooth[0, 1].item() == pytest.approx(math.hypot(50.0, 2.0) - 2.0)
+    with pytest.raises(ValueError, match="distance_smoothing must be > 0"):
+        train.TrainConfig(distance_smoothing=0.0)
 
 
 def test_path_weight_scales_only_the_running_error_term():
