@@ -1,6 +1,6 @@
 """Emitter reach: a policy whose outputs fade to zero away from every sphere (ControllerConfig.emitter_reach).
 
-The shipped move spends 70% of its fluid on tiles more than 30 units from its sphere
+The move shipped when the gate was added spent 70% of its fluid on tiles more than 30 units from its sphere
 (models.metrics.volume_share_by_tile_distance). Multiplying its outputs by models.features.reach_gate (1 near a
 sphere, a linear ramp down to 0 farther out) cuts that spending without retraining: the gate has no weights, it
 is part of the controller's config, and a fine-tune may switch it on (`fluid-streams train --emitter-reach`).

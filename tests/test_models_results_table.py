@@ -75,6 +75,10 @@ def test_a_gated_policy_says_where_its_emitters_are_off(tmp_path):
     path = tmp_path / "energy" / "metrics.json"
     path.write_text(json.dumps({**json.loads(path.read_text()), "emitter_reach": [25.0, 50.0]}))
     assert "(45 after move_bptt240; emitters gated off beyond 50 units of the sphere)" in results_table.table(tmp_path)
+    lifted = {**json.loads(path.read_text()), "emitter_reach_lift": [35.0, 10.0]}
+    path.write_text(json.dumps(lifted))
+    lifted_text = "gated off beyond 50 units of the sphere, on while a sphere is over 40 units from its goal)"
+    assert lifted_text in results_table.table(tmp_path)
 
 
 def test_judged_shares_come_with_their_interval(tmp_path):
