@@ -84,6 +84,10 @@ class ControllerConfig:
             (self.emitter_reach >= 0.0, "emitter_reach must be >= 0 (0: no gate)"),
             (self.emitter_reach_ramp > 0.0, "emitter_reach_ramp must be > 0"),
             (self.emitter_reach_lift >= 0.0, "emitter_reach_lift must be >= 0 (0: no lift)"),
+            (
+                self.emitter_reach_lift == 0.0 or self.emitter_reach > 0.0,
+                "emitter_reach_lift lifts the reach gate: it needs emitter_reach > 0 (or set both to 0)",
+            ),
             (self.emitter_reach_lift_ramp > 0.0, "emitter_reach_lift_ramp must be > 0"),
             (all(tau >= 1.0 for tau in self.output_traces), "every output trace's time constant must be >= 1 step"),
             (all(tau >= 1.0 for tau in self.error_averages), "every error average's time constant must be >= 1 step"),

@@ -95,6 +95,8 @@ def test_a_lifted_gate_frees_every_emitter_while_a_sphere_is_far_from_its_goal()
         ControllerConfig(emitter_reach_lift=-1.0)
     with pytest.raises(ValueError, match="emitter_reach_lift_ramp must be > 0"):
         ControllerConfig(emitter_reach_lift_ramp=0.0)
+    with pytest.raises(ValueError, match="it needs emitter_reach > 0"):
+        ControllerConfig(emitter_reach_lift=30.0)
 
 
 def test_wrong_shapes_are_value_errors():
