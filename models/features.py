@@ -104,7 +104,7 @@ def reach_gate(positions: torch.Tensor, scales: FeatureScales, reach: float, ram
     positions: [B, K, 3]. Multiplying a policy's outputs by it switches off the emitters far from every sphere,
     which carry most of what a policy emits (models.metrics.volume_share_by_tile_distance).
     """
-    return torch.clamp((reach - nearest_sphere_distance(positions, scales)) / ramp + 0.5, 0.0, 1.0)
+    return _ramp(reach - nearest_sphere_distance(positions, scales), ramp)
 
 
 def reach_lift(positions: torch.Tensor, goals: torch.Tensor, lift: float, ramp: float) -> torch.Tensor:
@@ -115,7 +115,12 @@ def reach_lift(positions: torch.Tensor, goals: torch.Tensor, lift: float, ramp: 
     while a sphere has a long way to go, which the gate alone strands (models/EXPERIMENTS.md).
     """
     farthest = (positions - goals).norm(dim=-1).amax(dim=-1)  # [B]
-    return torch.clamp((farthest - lift) / ramp + 0.5, 0.0, 1.0)
+    return _ramp(farthest - lift, ramp)
+
+
+def _ramp(margin: torch.Tensor, width: float) -> torch.Tensor:
+    """0 for margin <= -width / 2, 1 for margin >= width / 2, linear between: the gate's and the lift's ramp."""
+    return torch.clamp(margin / width + 0.5, 0.0, 1.0)
 
 
 def observation_maps(

@@ -37,8 +37,9 @@ def with_emitter_reach(
             with_emitter_reach(member, reach, ramp, lift, lift_ramp)
         return policy
     inner = policy.policy if isinstance(policy, SymmetrisedPolicy) else policy
-    fields = {"emitter_reach": reach, "emitter_reach_ramp": ramp}
-    fields |= {"emitter_reach_lift": lift, "emitter_reach_lift_ramp": lift_ramp}
+    fields = dict(
+        emitter_reach=reach, emitter_reach_ramp=ramp, emitter_reach_lift=lift, emitter_reach_lift_ramp=lift_ramp
+    )
     changes = {k: v for k, v in fields.items() if v is not None}
     inner.config = dataclasses.replace(inner.config, **changes)  # validated by ControllerConfig
     return policy
