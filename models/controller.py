@@ -182,16 +182,26 @@ class RecurrentConvController(nn.Module):
         self.hidden_dropout = nn.Dropout(c.dropout)
 
     def take_over(self, source: RecurrentConvController) -> None:
-        """Take over the weights of a policy with fewer residual blocks, or without the error maps, output traces,
-        error averages or velocity changes, and otherwise the same weight shapes.
+        """Take over the weights of a policy with fewer residual blocks or feature channels, or without the error
+        maps, output traces, error averages or velocity changes, and otherwise the same weight shapes.
 
         The blocks beyond the source's come after them with their convolutions zeroed, so each is the identity,
-        and the error maps', the traces', the averages' and the velocity changes' convolutions start at zero: this
-        policy gives the source's outputs until training moves them, so a deeper policy (each block sees one tile
-        further), or one that sees more, can be fine-tuned from a trained one instead of trained from scratch.
+        and the error maps', the traces', the averages' and the velocity changes' convolutions start at zero. The
+        source's channels are the first M_theta of this policy's, in the same normalisation groups (a wider
+        policy keeps the group size); the new channels compute from everything, but nothing reads them yet: the
+        weights from them into the source's channels and into the heads start at zero. So this policy gives the
+        source's outputs until training moves them, and a deeper policy (each block sees one tile further), a
+        wider one, or one that sees more, can be fine-tuned from a trained one instead of trained from scratch.
         """
         if source.config.depth > self.config.depth:
             raise ValueError(f"source has {source.config.depth} blocks, more than this policy's {self.config.depth}")
+        width, own_width = source.config.feature_channels, self.config.feature_channels
+        group_size = width // source.config.norm_groups
+        if width > own_width or own_width // self.config.norm_groups != group_size:
+            raise ValueError(
+                f"source has {width} feature channels in groups of {group_size}: this policy needs at least as many, "
+                f"in groups of the same size, and has {own_width} in {self.config.norm_groups} groups"
+            )
         if source.config.error_maps and not self.config.error_maps:
             raise ValueError("source sees the error maps and this policy does not")
         if source.config.output_traces and source.config.output_traces != self.config.output_traces:
@@ -208,7 +218,11 @@ class RecurrentConvController(nn.Module):
             nn.init.zeros_(block.conv.weight)
             nn.init.zeros_(block.conv.bias)
         own = self.state_dict()
-        own.update(source.state_dict())
+        for name, weight in source.state_dict().items():
+            leading = tuple(slice(0, n) for n in weight.shape)  # the source's channels come first
+            if weight.dim() > 1:  # convolutions: the source's outputs read none of the new inputs
+                own[name][: weight.shape[0], weight.shape[1] :] = 0.0
+            own[name][leading] = weight
         self.load_state_dict(own)
 
     def initial_hidden(self, batch_size: int, device=None, dtype=None) -> torch.Tensor:

@@ -67,14 +67,18 @@ def export_policy(shipped: torch.nn.Module, directory: pathlib.Path, training: d
 
 def start_from(policy: RecurrentConvController, init_from: str, controller: ControllerConfig) -> None:
     """Give `policy` (config `controller`) the weights of the pretrained policy `init_from`, a symmetrised one's
-    shared weights: its config may differ only in the OBSERVATION_GAINS and WEIGHTLESS_FIELDS, a greater depth and
-    memories switched on (RecurrentConvController.take_over starts those from the source's outputs)."""
+    shared weights: its config may differ only in the OBSERVATION_GAINS and WEIGHTLESS_FIELDS, a greater depth, more
+    feature channels in groups of the same size, and memories switched on (RecurrentConvController.take_over starts
+    those from the source's outputs)."""
     source = pretrained.load_controller(init_from)
     if isinstance(source, SymmetrisedPolicy):  # fine-tune the weights its averaged copies share
         source = source.policy
+    widened = controller.feature_channels > source.config.feature_channels
     grown = dataclasses.replace(
         source.config,
         depth=max(source.config.depth, controller.depth),
+        feature_channels=controller.feature_channels if widened else source.config.feature_channels,
+        norm_groups=controller.norm_groups if widened else source.config.norm_groups,
         error_maps=source.config.error_maps or controller.error_maps,
         output_traces=source.config.output_traces or controller.output_traces,
         error_averages=source.config.error_averages or controller.error_averages,
@@ -84,7 +88,8 @@ def start_from(policy: RecurrentConvController, init_from: str, controller: Cont
         changeable = ", ".join(OBSERVATION_GAINS + WEIGHTLESS_FIELDS)
         raise ValueError(
             f"--init-from {init_from}: its controller config {source.config} differs from "
-            f"this run's {controller} (only {changeable} may differ, depth may grow and the error maps, "
-            "output traces, error averages and velocity changes may be switched on)"
+            f"this run's {controller} (only {changeable} may differ, depth and feature_channels may grow, the "
+            "latter with norm_groups keeping the group size, and the error maps, output traces, error averages "
+            "and velocity changes may be switched on)"
         )
     policy.take_over(source)

@@ -100,8 +100,37 @@ def test_init_from_a_shallower_policy_starts_from_its_outputs(tmp_path):
     deeper.load_state_dict(torch.load(tmp_path / "deep" / "checkpoint.pt", weights_only=True)["policy"])
     assert deeper.blocks[3].conv.weight.abs().sum() == 0
     assert_same_steps(source, deeper, goals=torch.tensor([[[55.0, 40.0, 30.0]]]))
-    with pytest.raises(ValueError, match="depth may grow"):
+    with pytest.raises(ValueError, match="depth and feature_channels may grow"):
         train.main("move", train.TrainConfig(run_dir=str(tmp_path / "x"), controller=ControllerConfig(depth=1), **tiny))
+
+
+def test_init_from_a_narrower_policy_starts_from_its_outputs_and_trains_the_new_channels(tmp_path):
+    torch.manual_seed(11)
+    source = RecurrentConvController(ControllerConfig(error_maps=True))  # 32 channels in 4 groups of 8
+    pretrained.save_policy(source, tmp_path / "source")
+    wide = ControllerConfig(feature_channels=64, norm_groups=8, depth=4, error_maps=True)
+    tiny = {**TINY, "init_from": str(tmp_path / "source"), "iterations": 1}
+    train.main("move", train.TrainConfig(run_dir=str(tmp_path / "wide"), controller=wide, lr=0.0, **tiny))
+    wider = RecurrentConvController(wide)
+    wider.load_state_dict(torch.load(tmp_path / "wide" / "checkpoint.pt", weights_only=True)["policy"])
+    assert wider.stem.weight[32:].abs().min() > 0  # the new channels compute from the inputs
+    assert wider.blocks[0].conv.weight[32:].abs().sum() > 0
+    for read_by_source in (wider.blocks[0].conv.weight[:32, 32:], wider.emitter_head.weight[:, 32:]):
+        assert read_by_source.abs().sum() == 0
+    assert_same_steps(source, wider, goals=torch.tensor([[[55.0, 40.0, 30.0]]]))
+
+    # One step of training moves the weights that read the new channels: the network can come to use them.
+    train.main("move", train.TrainConfig(run_dir=str(tmp_path / "trained"), controller=wide, lr=1e-4, **tiny))
+    learnt = torch.load(tmp_path / "trained" / "checkpoint.pt", weights_only=True)["policy"]
+    assert learnt["emitter_head.weight"][:, 32:].abs().min() > 0
+    assert learnt["blocks.0.conv.weight"][:32, 32:].abs().max() > 0
+
+    regrouped = dataclasses.replace(wide, norm_groups=4)  # groups of 16 would mix the source's channels with new
+    with pytest.raises(ValueError, match="groups of the same size"):
+        train.main("move", train.TrainConfig(run_dir=str(tmp_path / "x"), controller=regrouped, **tiny))
+    narrower = ControllerConfig(feature_channels=16, error_maps=True)
+    with pytest.raises(ValueError, match="feature_channels may grow"):
+        train.main("move", train.TrainConfig(run_dir=str(tmp_path / "x"), controller=narrower, **tiny))
 
 
 def test_init_from_with_error_maps_keeps_the_outputs_and_learns_them_faster(tmp_path):
