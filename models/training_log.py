@@ -3,6 +3,9 @@
 Reads runs/<task>/metrics.jsonl (one line per iteration, written by models.train) and reports the training
 cost (seconds per iteration, total wall time of the iterations) and the learning curve: the median and mean
 final distance per block of iterations. Also draws the curve to results/<run name>/learning_curve.png.
+With `--against runs/OTHER`, a run of the same seed and recipe, so of the same episodes, the two runs' losses are
+paired iteration by iteration: one iteration's loss swings with its episodes far more than with a change of the
+policy, and only on the same episodes does the difference say which policy fits them better.
 """
 
 from __future__ import annotations
@@ -75,6 +78,21 @@ def summarise(records: list[dict], block: int = 100) -> dict:
     }
 
 
+def paired_losses(records: list[dict], other: list[dict]) -> dict:
+    """The training loss of two runs at the iterations both logged: how many this run's is lower at, and the
+    means of both over those iterations."""
+    other_loss = {r["iteration"]: r["loss"] for r in other}
+    pairs = [(r["loss"], other_loss[r["iteration"]]) for r in records if r["iteration"] in other_loss]
+    if not pairs:
+        raise ValueError("the two runs logged no iteration in common")
+    return {
+        "iterations": len(pairs),
+        "lower": sum(own < theirs for own, theirs in pairs),
+        "loss_mean": statistics.fmean(own for own, _ in pairs),
+        "other_loss_mean": statistics.fmean(theirs for _, theirs in pairs),
+    }
+
+
 def plot_curve(summary: dict, path: pathlib.Path, title: str) -> None:
     centres = [c["first_iteration"] + c["iterations"] / 2 for c in summary["curve"]]
     fig, ax = plt.subplots(figsize=(6, 3.5))
@@ -89,15 +107,22 @@ def plot_curve(summary: dict, path: pathlib.Path, title: str) -> None:
     plt.close(fig)
 
 
-def main(run_dir: pathlib.Path = pathlib.Path("runs/move"), block: int = 100, out: pathlib.Path | None = None) -> dict:
+def main(
+    run_dir: pathlib.Path = pathlib.Path("runs/move"),
+    block: int = 100,
+    out: pathlib.Path | None = None,
+    against: pathlib.Path | None = None,
+) -> dict:
     """Print a run's training cost and learning curve, and draw the curve.
 
     Args:
         run_dir: the run's folder, holding metrics.jsonl.
         block: iterations per point of the learning curve.
         out: the curve's PNG; default results/<run name>/learning_curve.png.
+        against: another run's folder, of the same seed and recipe: the two runs' losses paired by iteration.
     """
-    summary = summarise(read_log(run_dir / "metrics.jsonl"), block)
+    records = read_log(run_dir / "metrics.jsonl")
+    summary = summarise(records, block)
     print(
         f"{run_dir}: {summary['iterations']} iterations, "
         f"{summary['seconds_per_iteration_median']:.2f} s/iteration (median; mean "
@@ -112,6 +137,12 @@ def main(run_dir: pathlib.Path = pathlib.Path("runs/move"), block: int = 100, ou
         print(
             f"| {c['first_iteration']}-{last} | {c['final_distance_median']:.1f} | "
             f"{c['final_distance_mean']:.1f} | {' | '.join(optional)} |"
+        )
+    if against is not None:
+        summary["paired"] = paired = paired_losses(records, read_log(against / "metrics.jsonl"))
+        print(
+            f"\nagainst {against}: loss lower at {paired['lower']} of the {paired['iterations']} iterations both "
+            f"logged; mean {paired['loss_mean']:.4g} against {paired['other_loss_mean']:.4g}"
         )
     out = out or RESULTS_DIR / run_dir.name / "learning_curve.png"
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -45,6 +45,21 @@ def test_pool_starts_are_counted_only_for_runs_that_started_from_a_pool(tmp_path
     assert training_log.summarise(training_log.read_log(tmp_path / "metrics.jsonl"))["pool_starts"] is None
 
 
+def test_two_runs_losses_paired_by_iteration(tmp_path):
+    own, other = tmp_path / "own", tmp_path / "other"
+    for run, losses in ((own, [5.0, 2.0, 7.0, 1.0]), (other, [6.0, 3.0, 4.0])):
+        run.mkdir()
+        _write_log(
+            run / "metrics.jsonl",
+            [{"iteration": i, "loss": v, "final_distance": 1.0, "seconds": 1.0} for i, v in enumerate(losses)],
+        )
+    summary = training_log.main(run_dir=own, out=tmp_path / "curve.png", against=other)
+    assert summary["paired"] == {"iterations": 3, "lower": 2, "loss_mean": 14 / 3, "other_loss_mean": 13 / 3}
+    _write_log(other / "metrics.jsonl", [{"iteration": 9, "loss": 1.0, "final_distance": 1.0, "seconds": 1.0}])
+    with pytest.raises(ValueError, match="no iteration in common"):
+        training_log.main(run_dir=own, out=tmp_path / "curve.png", against=other)
+
+
 def test_bad_logs_are_clear_errors(tmp_path):
     with pytest.raises(ValueError, match="no training log"):
         training_log.read_log(tmp_path / "missing.jsonl")
