@@ -302,6 +302,11 @@ class WorldRunner:
         return getattr(config, "num_spheres", None)
 
     def _checked_policy(self, policy: Policy, name: str, task: str) -> Policy:
+        if getattr(policy, "sees_flow", False):
+            raise ValueError(
+                f"policy '{name}' sees the fluid (flow_oracle, a diagnostic of models/EXPERIMENTS.md); the "
+                "playground runs only policies that see the spheres' state"
+            )
         controls = self._policy_controls(policy)
         if controls is not None and controls != SPHERES_PER_TASK[task]:
             raise ValueError(

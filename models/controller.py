@@ -20,7 +20,9 @@ scales.velocity_change_scale, is seen on the sphere's footprint through a fourth
 zero. It is the fluid's push on the sphere (with gravity), which the velocity shows only once it has acted for
 a while: a hover is buffeted by a flow the policy cannot see, and this is where the flow first shows.
 The controller sees only the spheres' state, never the fluid, so one trained at one grid resolution can drive a
-simulation at another.
+simulation at another; the one exception is a diagnostic: with flow_oracle it is also given the fluid's velocity
+per tile column (models.flow_oracle), through a fifth convolution that starts at zero, to measure whether
+knowing the flow would help it (such a policy is not one of the task's).
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ from models.features import (
     reach_gate,
     reach_lift,
 )
+from models.flow_oracle import FLOW_MAP_CHANNELS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -71,6 +74,9 @@ class ControllerConfig:
     # each sphere's change of velocity since the step before as a further input, its last velocity carried in
     # the hidden state
     velocity_changes: bool = False
+    # a diagnostic, not a policy of the task: it is also given the fluid's velocity per tile column and height band
+    # (models.flow_oracle.flow_maps) as a further input, through a convolution of its own
+    flow_oracle: bool = False
     scales: FeatureScales = dataclasses.field(default_factory=FeatureScales)  # observation geometry/scales
 
     def __post_init__(self) -> None:
@@ -175,6 +181,10 @@ class RecurrentConvController(nn.Module):
             self.change_stem = nn.Conv2d(3 * c.num_spheres, c.feature_channels, 3, padding=1)
             nn.init.zeros_(self.change_stem.weight)
             nn.init.zeros_(self.change_stem.bias)
+        if c.flow_oracle:
+            self.flow_stem = nn.Conv2d(FLOW_MAP_CHANNELS, c.feature_channels, 3, padding=1)
+            nn.init.zeros_(self.flow_stem.weight)
+            nn.init.zeros_(self.flow_stem.bias)
         self.blocks = nn.ModuleList(ConvBlock(c.feature_channels, c.norm_groups) for _ in range(c.depth))
         self.out_norm = nn.GroupNorm(c.norm_groups, c.feature_channels)
         self.emitter_head = nn.Conv2d(c.feature_channels, 1, kernel_size=1)
@@ -183,11 +193,11 @@ class RecurrentConvController(nn.Module):
 
     def take_over(self, source: RecurrentConvController) -> None:
         """Take over the weights of a policy with fewer residual blocks or feature channels, or without the error
-        maps, output traces, error averages or velocity changes, and otherwise the same weight shapes.
+        maps, output traces, error averages, velocity changes or flow oracle, and otherwise the same weight shapes.
 
         The blocks beyond the source's come after them with their convolutions zeroed, so each is the identity,
-        and the error maps', the traces', the averages' and the velocity changes' convolutions start at zero. The
-        source's channels are the first M_theta of this policy's, in the same normalisation groups (a wider
+        and the error maps', the traces', the averages', the velocity changes' and the flow's convolutions start at
+        zero. The source's channels are the first M_theta of this policy's, in the same normalisation groups (a wider
         policy keeps the group size); the new channels compute from everything, but nothing reads them yet: the
         weights from them into the source's channels and into the heads start at zero. So this policy gives the
         source's outputs until training moves them, and a deeper policy (each block sees one tile further), a
@@ -214,6 +224,8 @@ class RecurrentConvController(nn.Module):
             )
         if source.config.velocity_changes and not self.config.velocity_changes:
             raise ValueError("source sees the velocity changes and this policy does not")
+        if source.config.flow_oracle and not self.config.flow_oracle:
+            raise ValueError("source sees the fluid (flow_oracle) and this policy does not")
         for block in self.blocks[source.config.depth :]:
             nn.init.zeros_(block.conv.weight)
             nn.init.zeros_(block.conv.bias)
@@ -239,10 +251,21 @@ class RecurrentConvController(nn.Module):
         )
         return torch.cat([h, h.new_zeros(batch_size, c.state_channels - c.hidden_channels, g, g)], dim=1)
 
+    @property
+    def sees_flow(self) -> bool:
+        """Whether each call needs `flow` (ControllerConfig.flow_oracle; models.flow_oracle.flow_inputs)."""
+        return self.config.flow_oracle
+
     def forward(
-        self, positions: torch.Tensor, velocities: torch.Tensor, goals: torch.Tensor, h: torch.Tensor
+        self,
+        positions: torch.Tensor,
+        velocities: torch.Tensor,
+        goals: torch.Tensor,
+        h: torch.Tensor,
+        flow: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """positions, velocities, goals: [B, K, 3]; h: [B, state_channels, G, G] (initial_hidden).
+        """positions, velocities, goals: [B, K, 3]; h: [B, state_channels, G, G] (initial_hidden); flow: the flow
+        maps [B, 9, G, G] (models.flow_oracle) for a policy with flow_oracle, ignored by any other.
 
         Returns outputs [B, G, G] in [0, 1] (emitter (i, j), i along x) and the next hidden state.
         """
@@ -257,6 +280,11 @@ class RecurrentConvController(nn.Module):
             raise ValueError(
                 f"hidden state must be [{positions.shape[0]}, {c.state_channels}, {g}, {g}] "
                 f"(policy.initial_hidden(batch_size)), got {list(h.shape)}"
+            )
+        if c.flow_oracle and flow is None:
+            raise ValueError(
+                "this policy sees the fluid (flow_oracle, a diagnostic): pass "
+                "the flow maps at every step (models.flow_oracle.flow_inputs)"
             )
         param = self.stem.weight
         maps = observation_maps(
@@ -278,6 +306,8 @@ class RecurrentConvController(nn.Module):
         if c.velocity_changes:
             changes, last = self._velocity_changes(last, velocities)  # [B, 3K], [B, 3K + 1, G, G]
             x = x + self.change_stem(self._on_footprints(changes, masks, c.scales.velocity_change_scale))
+        if c.flow_oracle:
+            x = x + self.flow_stem(flow.to(param.device, param.dtype))
         for block in self.blocks:
             x = block(x)
         x = torch.relu(self.out_norm(x))

@@ -65,9 +65,19 @@ class EnsemblePolicy(nn.Module):
         """The members' initial hidden states: [batch_size, sum_m rows_m * channels_m, G, G]."""
         return self._joined([m.initial_hidden(batch_size, device=device, dtype=dtype) for m in self.members])
 
-    def forward(self, positions, velocities, goals, h):
-        """positions, velocities, goals: [B, K, 3]; h as initial_hidden(B) -> outputs [B, G, G], h."""
-        steps = [member(positions, velocities, goals, part) for member, part in zip(self.members, self._split(h))]
+    @property
+    def sees_flow(self) -> bool:
+        """Whether some member sees the fluid (models.flow_oracle); the others ignore `flow`."""
+        return any(member.sees_flow for member in self.members)
+
+    def forward(self, positions, velocities, goals, h, flow=None):
+        """positions, velocities, goals: [B, K, 3]; h as initial_hidden(B); flow: None, or the flow maps for the
+        members that see the fluid -> outputs [B, G, G], h."""
+        seen = {} if flow is None else {"flow": flow}
+        steps = [
+            member(positions, velocities, goals, part, **(seen if member.sees_flow else {}))
+            for member, part in zip(self.members, self._split(h))
+        ]
         outputs = torch.stack([u for u, _ in steps])  # [members, B, G, G]
         if self.weights is None:
             outputs = outputs.mean(dim=0)

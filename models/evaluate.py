@@ -25,6 +25,7 @@ from tqdm import tqdm  # noqa: E402
 
 import sim  # noqa: E402
 from models import metrics, summary  # noqa: E402
+from models.flow_oracle import flow_inputs  # noqa: E402
 from models.pretrained import load_pretrained, sim_mismatch  # noqa: E402
 from models.reach import with_emitter_reach  # noqa: E402
 from models.symmetry import SymmetrisedPolicy, task_symmetries  # noqa: E402
@@ -88,7 +89,7 @@ def rollout(
         if step == forget_step:
             h = policy.initial_hidden(world.batch_size)
         if freeze_step is None or step < freeze_step:
-            u, h = policy(state.positions, state.velocities, goals, h)
+            u, h = policy(state.positions, state.velocities, goals, h, **flow_inputs(policy, world, state))
             if pause_step is not None and pause_step <= step < pause_step + pause_steps:
                 u = torch.zeros_like(u)
         state = world.step(state, u)

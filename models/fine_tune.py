@@ -83,13 +83,14 @@ def start_from(policy: RecurrentConvController, init_from: str, controller: Cont
         output_traces=source.config.output_traces or controller.output_traces,
         error_averages=source.config.error_averages or controller.error_averages,
         velocity_changes=source.config.velocity_changes or controller.velocity_changes,
+        flow_oracle=source.config.flow_oracle or controller.flow_oracle,
     )
     if with_changeable_fields(grown, controller) != controller:
         changeable = ", ".join(OBSERVATION_GAINS + WEIGHTLESS_FIELDS)
         raise ValueError(
             f"--init-from {init_from}: its controller config {source.config} differs from "
             f"this run's {controller} (only {changeable} may differ, depth and feature_channels may grow, the "
-            "latter with norm_groups keeping the group size, and the error maps, output traces, error averages "
-            "and velocity changes may be switched on)"
+            "latter with norm_groups keeping the group size, and the error maps, output traces, error averages, "
+            "velocity changes and flow oracle may be switched on)"
         )
     policy.take_over(source)

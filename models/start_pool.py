@@ -28,6 +28,7 @@ import tyro
 import sim
 from models import metrics
 from models.evaluate import EVAL_SEED, start_state
+from models.flow_oracle import flow_inputs
 from models.pretrained import load_pretrained
 from models.tasks import get_task, sample_episodes
 
@@ -99,7 +100,7 @@ def collect(policy, world: sim.World, episodes, kind: str, save_steps: list[int]
             fields = {name: getattr(state, name) for name in STATE_FIELDS}
             taken.append((step, keep, fields))
         if step < episode_steps:
-            u, h = policy(state.positions, state.velocities, goals, h)
+            u, h = policy(state.positions, state.velocities, goals, h, **flow_inputs(policy, world, state))
             state = world.step(state, u)
     solved = ~unfinished(state.positions, goals, kind)
     parts = {name: [] for name in FIELDS}

@@ -65,6 +65,17 @@ def _table_to_outputs(u: torch.Tensor, s: Symmetry) -> torch.Tensor:
     return _mirrored(u.transpose(-1, -2) if s.swap_xy else u, s)
 
 
+def _flow_to_frame(maps: torch.Tensor, s: Symmetry) -> torch.Tensor:
+    """Flow maps [B, bands * 3, G, G] (models.flow_oracle, (x, y, z) per band) on the table -> the same in the frame
+    of s: the tiles move as the emitter outputs do, and the components turn with them."""
+    b, g = maps.shape[0], maps.shape[-1]
+    parts = _table_to_outputs(maps.view(b, -1, 3, g, g), s)  # [B, bands, 3, G, G]
+    if s.swap_xy:
+        parts = parts[:, :, [1, 0, 2]]
+    sign = parts.new_tensor([-1.0 if s.mirror_x else 1.0, -1.0 if s.mirror_y else 1.0, 1.0])
+    return (parts * sign[:, None, None]).reshape(b, -1, g, g)
+
+
 def task_symmetries(num_spheres: int, fixed_goals=None, domain_size: float = 100.0) -> list[Symmetry]:
     """The symmetries of D4 that map a task's goals onto themselves, the identity first.
 
@@ -113,8 +124,13 @@ class SymmetrisedPolicy(nn.Module):
     def initial_hidden(self, batch_size: int, device=None, dtype=None) -> torch.Tensor:
         return self.policy.initial_hidden(len(self.symmetries) * batch_size, device=device, dtype=dtype)
 
-    def forward(self, positions, velocities, goals, h):
-        """positions, velocities, goals: [B, K, 3]; h: [S * B, C, G, G] -> outputs [B, G, G], h."""
+    @property
+    def sees_flow(self) -> bool:
+        return self.policy.sees_flow
+
+    def forward(self, positions, velocities, goals, h, flow=None):
+        """positions, velocities, goals: [B, K, 3]; h: [S * B, C, G, G]; flow: None, or flow maps [B, 9, G, G]
+        (models.flow_oracle) on the table -> outputs [B, G, G], h."""
         size = self.config.scales.domain_size
         frames = [
             (
@@ -125,7 +141,10 @@ class SymmetrisedPolicy(nn.Module):
             for s in self.symmetries
         ]
         batched = [torch.cat(parts) for parts in zip(*frames)]  # 3 x [S * B, K, 3]
-        outputs, h = self.policy(*batched, h)  # [S * B, G, G]
+        seen = {}  # the controller API's four arguments only, unless the policy sees the fluid
+        if flow is not None:
+            seen["flow"] = torch.cat([_flow_to_frame(flow, s) for s in self.symmetries])  # [S * B, 9, G, G]
+        outputs, h = self.policy(*batched, h, **seen)  # [S * B, G, G]
         per_symmetry = outputs.chunk(len(self.symmetries))
         back = [_outputs_to_table(u, s) for u, s in zip(per_symmetry, self.symmetries)]
         return torch.stack(back).mean(dim=0), h

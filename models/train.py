@@ -59,6 +59,7 @@ from tqdm import tqdm
 import sim
 from models import fine_tune, losses, pretrained, run_files, start_pool
 from models.controller import RecurrentConvController
+from models.flow_oracle import flow_inputs
 from models.symmetry import SymmetrisedPolicy, task_symmetries
 from models.tasks import Scenario, get_task, pushed, random_pushes, sample_episodes
 from models.train_config import LAYER_LR_SCALES, SCENARIO_OVERRIDES, TrainConfig
@@ -91,7 +92,7 @@ def _episode_loss(
 
     with torch.no_grad():  # warm-up: no graph kept
         for _ in range(steps - cfg.backprop_steps):
-            previous, h = policy(state.positions, state.velocities, goals, h)
+            previous, h = policy(state.positions, state.velocities, goals, h, **flow_inputs(module, world, state))
             state = world.step(state, previous)
     state, h = state.detach(), h.detach()
     if cfg.kick_speed > 0:
@@ -110,7 +111,8 @@ def _episode_loss(
     flow = torch.zeros_like(path)  # sum_k flow_energy_term, [B]
     changes = 0  # terms in those sums: one fewer than the window's steps without a warm-up
     for _ in range(window):
-        outputs, h = policy(state.positions, state.velocities, goals, h)  # [B, G, G]
+        seen = flow_inputs(module, world, state)  # none unless the policy sees the fluid (models.flow_oracle)
+        outputs, h = policy(state.positions, state.velocities, goals, h, **seen)  # [B, G, G]
         # Only the simulator step is recomputed: DDP's forward must not rerun inside the backward pass.
         state = advance(world, state, outputs, recompute=cfg.recompute_physics)
         squared = ((state.positions - goals) ** 2).sum(dim=-1)  # [B, K]

@@ -14,6 +14,7 @@ LAYER_LR_SCALES = {
     "trace_stem": "output_traces_lr_scale",
     "average_stem": "error_averages_lr_scale",
     "change_stem": "velocity_changes_lr_scale",
+    "flow_stem": "flow_oracle_lr_scale",
 }
 # The fields that, when not None, replace those of the task's training scenario (models.tasks.Scenario).
 SCENARIO_OVERRIDES = ("high_goal_share", "crossed_share", "head_on_share", "goal_margin", "wind_fraction", "wind_share")
@@ -58,6 +59,7 @@ class TrainConfig:
     output_traces_lr_scale: float = 1.0  # the same for the output traces' convolution
     error_averages_lr_scale: float = 1.0  # the same for the error averages' convolution
     velocity_changes_lr_scale: float = 1.0  # the same for the velocity changes' convolution
+    flow_oracle_lr_scale: float = 1.0  # the same for the flow oracle's convolution (models.flow_oracle)
     grad_clip: float = 1.0  # max global gradient norm
     beta: float | None = None  # energy weight; None: the task's (0.001, energy 0.02)
     energy_norm: Literal["squared", "absolute"] = "squared"  # beta * sum_k |u_k|^2 (paper), or sum_k |u_k|_1

@@ -89,6 +89,18 @@ def test_policy_that_cannot_drive_the_task_is_refused(runner):
     assert runner.policy_name == "move"
 
 
+def test_a_policy_that_sees_the_fluid_is_refused():
+    oracle = models.RecurrentConvController(models.ControllerConfig(flow_oracle=True)).eval()
+    runner = WorldRunner(CFG, task="move", load_policy=lambda name: oracle if name == "oracle" else untrained(name))
+    try:
+        with pytest.raises(ValueError, match="sees the fluid"):
+            runner.set_policy("oracle")
+        assert runner.policy_name == "move"
+        runner.step_once()
+    finally:
+        runner.stop()
+
+
 def test_missing_pretrained_policy_gives_a_clear_error():
     with pytest.raises(PolicyNotFoundError, match="no pretrained policy 'no_such_policy'.*fluid-streams train"):
         WorldRunner(CFG, task="move", policy="no_such_policy")
