@@ -6,6 +6,7 @@ import torch
 
 import models
 import sim
+from models.flow_oracle import FLOW_MAP_CHANNELS
 from models.pretrained import CONFIG_FILE, PRETRAINED_DIR, WEIGHTS_FILE, available, sim_mismatch
 
 
@@ -70,7 +71,9 @@ def test_shipped_policies_load_and_are_small():
         policy = models.load_pretrained(name)
         weights = list((PRETRAINED_DIR / name).rglob(WEIGHTS_FILE))  # an ensemble's: one per member
         assert weights and all(path.stat().st_size < 1_000_000 for path in weights)
-        outputs, _ = policy(*(torch.full((1, policy.config.num_spheres, 3), 40.0),) * 3, policy.initial_hidden(1))
+        seen = {"flow": torch.zeros(1, FLOW_MAP_CHANNELS, 8, 8)} if policy.sees_flow else {}  # a diagnostic's
+        state = (torch.full((1, policy.config.num_spheres, 3), 40.0),) * 3
+        outputs, _ = policy(*state, policy.initial_hidden(1), **seen)
         assert outputs.shape == (1, 8, 8)
 
 
