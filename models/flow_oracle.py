@@ -5,9 +5,10 @@ own first steps leave behind: with the fluid set at rest mid-episode the shipped
 side in 95% of the episodes, not 86% (`fluid-streams eval --calm-step 320`, models/EXPERIMENTS.md). Whether a
 policy could use that flow, if it knew it, is what `ControllerConfig.flow_oracle` measures: such a policy also
 sees `flow_maps`, the fluid's velocity averaged over each emitter tile's column in three height bands, through a
-convolution that starts at zero. If it delivers more, an estimate of that flow from what the controller may see
-(its own outputs and the spheres' motion) is worth building; if not, the flow's information is not what the policy
-lacks. The playground refuses such policies (app.world_runner).
+convolution that starts at zero. Had it delivered more, an estimate of that flow from what the controller may see
+(its own outputs and the spheres' motion) would have been worth building; given the flow, the shipped
+two_objects', move's and keep's runs met their targets no better (models/EXPERIMENTS.md, "Seeing the fluid
+itself does not help either"). The playground refuses such policies (app.world_runner).
 
     maps = flow_maps(state, grid=8, max_emitter_speed=5.0)   # [B, 9, 8, 8]: (band, x/y/z) per tile
 """
