@@ -19,10 +19,10 @@ from models.tasks import get_task, sample_episodes
 N = 16
 
 
-def _state_with_flow(seed=0):
+def _state_with_flow():
     world = sim.World(sim.SimConfig(resolution=N, smoke=False), batch_size=2, num_spheres=1)
     state = world.reset(positions=torch.tensor([[[30.0, 60.0, 10.0]], [[70.0, 20.0, 30.0]]]))
-    generator = torch.Generator().manual_seed(seed)
+    generator = torch.Generator().manual_seed(0)
     fields = ("velocity_x", "velocity_y", "velocity_z")
     return world, dataclasses.replace(
         state, **{name: torch.randn(getattr(state, name).shape, generator=generator) for name in fields}
@@ -30,7 +30,7 @@ def _state_with_flow(seed=0):
 
 
 def test_flow_maps_average_each_tile_column_per_height_band():
-    world, state = _state_with_flow()
+    _, state = _state_with_flow()
     uniform = dataclasses.replace(
         state,
         velocity_x=torch.full_like(state.velocity_x, 2.5),
@@ -77,9 +77,9 @@ def test_flow_maps_turn_with_the_table_as_the_fluid_does():
         torch.testing.assert_close(_flow_to_frame(maps, s), expected)
 
 
-def _oracle(spheres=1, seed=3):
-    torch.manual_seed(seed)
-    policy = RecurrentConvController(ControllerConfig(num_spheres=spheres, flow_oracle=True)).eval()
+def _oracle():
+    torch.manual_seed(3)
+    policy = RecurrentConvController(ControllerConfig(flow_oracle=True)).eval()
     with torch.no_grad():
         policy.flow_stem.weight.normal_(std=0.3)  # it starts at zero: give it something to see
     return policy
