@@ -18,7 +18,7 @@ from fastapi.responses import FileResponse, JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
 
 from app.goals import GOAL_HIGH, GOAL_LOW
-from app.policies import TASKS, PolicyNotFoundError, available_policies
+from app.policies import TASKS, PolicyNotFoundError, available_policies, policies_for_task
 from app.recording import MEDIA_TYPES, Recorder, RecordingError, RecordingInfo, RecordingStore
 from app.world_runner import MAX_STEPS_PER_SECOND, WorldRunner
 
@@ -77,7 +77,7 @@ class StateOut(BaseModel):
     step: int
     task: str
     policy: str
-    policies: list[str]
+    policies: list[str] = Field(description="the policies that can drive this task, the shipped ones first")
     positions: list[list[float]]
     velocities: list[list[float]]
     goals: list[list[float]]
@@ -129,9 +129,9 @@ def create_app(
         errors = [{"loc": list(e["loc"]), "msg": e["msg"], "type": e["type"]} for e in exc.errors()]
         return JSONResponse(status_code=422, content={"detail": errors})
 
-    def policies() -> list[str]:
+    def policies(task: str) -> list[str]:
         try:
-            return available_policies()
+            return policies_for_task(task, experiments=True)
         except ImportError:
             return []
 
@@ -141,7 +141,7 @@ def create_app(
             step=s.step,
             task=s.task,
             policy=s.policy,
-            policies=sorted(set(policies()) | {s.policy}),
+            policies=names if s.policy in (names := policies(s.task)) else [s.policy, *names],
             positions=s.positions.tolist(),
             velocities=s.velocities.tolist(),
             goals=s.goals.tolist(),
@@ -210,9 +210,11 @@ def create_app(
 
     @app.put("/api/policy")
     def set_policy(body: PolicyIn) -> StateOut:
-        names = policies()
-        if body.policy not in names:
-            raise HTTPException(status_code=422, detail=f"unknown policy '{body.policy}'; available: {names}")
+        if body.policy not in available_policies():
+            raise HTTPException(
+                status_code=422,
+                detail=f"unknown policy '{body.policy}'; those for task '{runner.task}': {policies(runner.task)}",
+            )
         try:
             runner.set_policy(body.policy)
         except (PolicyNotFoundError, ValueError) as err:

@@ -15,13 +15,14 @@ import viser
 import viser.uplot
 
 from app import slices
-from app.policies import TASKS, available_policies
+from app.policies import TASKS, policies_for_task
 from app.recording import Recorder, RecordingError
 from app.scene import PlaygroundScene, SceneLoop, sphere_color
 from app.world_runner import WorldRunner
 
 PLOT_PERIOD = 0.2  # seconds between plot updates
 STATUS_PERIOD = 0.25  # seconds between status and control refreshes
+POLICY_LIST_PERIOD = 5.0  # seconds between re-readings of models/pretrained/ for the policy list (new exports)
 
 
 class PlaygroundGui:
@@ -36,6 +37,7 @@ class PlaygroundGui:
         self.server, self.runner, self.scene, self.loop, self.recorder = server, runner, scene, loop, recorder
         self._last_status = self._last_plot = 0.0
         self._plot_spheres = -1
+        self._policy_list: tuple[tuple, float, tuple[str, ...]] = ((), 0.0, ())  # (for what, when, names)
         gui = server.gui
         snapshot = runner.snapshot()
         self.gui_status = gui.add_markdown("starting ...")
@@ -43,7 +45,12 @@ class PlaygroundGui:
         with gui.add_folder("Task"):
             self.gui_task = gui.add_dropdown("Task", TASKS, initial_value=snapshot.task)
             self.gui_policy = gui.add_dropdown(
-                "Policy", self._policy_options(snapshot.policy), initial_value=snapshot.policy
+                "Policy", self._policy_options(snapshot.task, snapshot.policy, False), initial_value=snapshot.policy
+            )
+            self.gui_experiments = gui.add_checkbox(
+                "Experiment policies",
+                initial_value=False,
+                hint="also list the experiments of models/EXPERIMENTS.md that can drive this task",
             )
             self.gui_random_goal = gui.add_button("Random goal", icon=viser.Icon.DICE)
             self.gui_reset = gui.add_button("Reset", icon=viser.Icon.REFRESH)
@@ -103,6 +110,12 @@ class PlaygroundGui:
         def _(event: viser.GuiEvent) -> None:
             if event.target.value != runner.task:
                 self._act(event, lambda: runner.set_task(event.target.value))
+
+        @self.gui_experiments.on_update
+        def _(event: viser.GuiEvent) -> None:
+            snapshot = runner.snapshot()
+            self.gui_policy.options = self._policy_options(snapshot.task, snapshot.policy, event.target.value)
+            self.gui_policy.value = snapshot.policy
 
         @self.gui_policy.on_update
         def _(event: viser.GuiEvent) -> None:
@@ -207,7 +220,7 @@ class PlaygroundGui:
         settled = lambda *handles: all(time.time() - h.update_timestamp > 1.0 for h in handles)  # noqa: E731
         if settled(self.gui_task):
             self.gui_task.value = snapshot.task
-        options = self._policy_options(snapshot.policy)
+        options = self._policy_options(snapshot.task, snapshot.policy, self.gui_experiments.value)
         if settled(self.gui_policy):
             if tuple(self.gui_policy.options) != options:
                 self.gui_policy.options = options
@@ -285,9 +298,15 @@ class PlaygroundGui:
             )
         self._plot_spheres = count
 
-    def _policy_options(self, current: str) -> tuple[str, ...]:
-        try:
-            names = available_policies()
-        except ImportError:
-            names = []
-        return tuple(sorted(set(names) | {current}))
+    def _policy_options(self, task: str, current: str, experiments: bool) -> tuple[str, ...]:
+        """The dropdown's names: the policies that can drive `task`, and the current one in any case."""
+        wanted = (task, current, experiments)
+        listed_for, listed_at, options = self._policy_list
+        if wanted != listed_for or time.monotonic() - listed_at > POLICY_LIST_PERIOD:
+            try:
+                names = policies_for_task(task, experiments=experiments)
+            except ImportError:
+                names = []
+            options = tuple(names) if current in names else (current, *names)
+            self._policy_list = (wanted, time.monotonic(), options)
+        return options

@@ -15,6 +15,9 @@ from models import tasks
 TASKS = ("keep", "move", "two_objects")
 SPHERES_PER_TASK = {task: tasks.get_task(task).eval.num_spheres for task in TASKS}
 DEFAULT_POLICY = {task: tasks.get_task(task).policy for task in TASKS}  # the policy each task preset names
+# The policies the README's results are of (each task preset's, energy among them); every other one under
+# models/pretrained/ is an experiment of models/EXPERIMENTS.md.
+SHIPPED_POLICIES = tuple(sorted({preset.policy for preset in tasks.TASKS.values()}))
 
 
 class Policy(Protocol):
@@ -37,6 +40,27 @@ def available_policies() -> list[str]:
     from models import pretrained
 
     return pretrained.available()
+
+
+def policies_for_task(task: str, experiments: bool = False) -> list[str]:
+    """The policies the playground can run on `task`: those that control its number of spheres and see only the
+    spheres' state. The shipped ones, the task's own first, or with `experiments` every one under
+    models/pretrained/, the shipped ones first.
+
+    A policy whose config cannot be read is left out here; choosing it by name gives the loader's error.
+    """
+    from models import pretrained
+
+    fitting = []
+    for name in available_policies():
+        try:
+            facts = pretrained.policy_facts(pretrained.PRETRAINED_DIR / name)
+        except ValueError:
+            continue
+        if facts.num_spheres == SPHERES_PER_TASK[task] and not facts.sees_flow:
+            fitting.append(name)
+    shipped = sorted((name for name in fitting if name in SHIPPED_POLICIES), key=lambda n: n != DEFAULT_POLICY[task])
+    return shipped + [name for name in fitting if name not in SHIPPED_POLICIES] if experiments else shipped
 
 
 def load_pretrained_policy(name: str, device: str = "cpu") -> Policy:

@@ -11,6 +11,7 @@ wrong.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import pathlib
 
@@ -174,6 +175,44 @@ def available() -> list[str]:
     if not PRETRAINED_DIR.is_dir():
         return []
     return sorted(p.name for p in PRETRAINED_DIR.iterdir() if (p / CONFIG_FILE).is_file())
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicyFacts:
+    """What a policy's config.json says about it, read without its weights."""
+
+    num_spheres: int  # the spheres it controls
+    sees_flow: bool  # a diagnostic that also needs the fluid's velocity (models.flow_oracle)
+
+
+def policy_facts(directory: str | pathlib.Path) -> PolicyFacts:
+    """The PolicyFacts of a saved policy from its config files alone (an ensemble's from its members').
+
+    Cheap enough to call for every shipped policy on each refresh of a list: a config is read again only when its
+    file changed. Raises ValueError naming the file when a config does not say.
+    """
+    config_path = pathlib.Path(directory) / CONFIG_FILE
+    try:
+        changed = config_path.stat().st_mtime_ns
+    except OSError as err:
+        raise ValueError(f"policy file {config_path} does not exist") from err
+    return _facts_of_config(config_path, changed)
+
+
+@functools.lru_cache(maxsize=1024)
+def _facts_of_config(config_path: pathlib.Path, _changed: int) -> PolicyFacts:
+    try:
+        data = json.loads(config_path.read_text())
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ValueError(f"{config_path} is not readable JSON: {err}") from err
+    if isinstance(data, dict) and isinstance(data.get("ensemble"), list) and data["ensemble"]:
+        members = [policy_facts(config_path.parent / str(name)) for name in data["ensemble"]]
+        return PolicyFacts(members[0].num_spheres, any(member.sees_flow for member in members))
+    controller = data.get("controller") if isinstance(data, dict) else None
+    spheres = controller.get("num_spheres", ControllerConfig.num_spheres) if isinstance(controller, dict) else None
+    if not isinstance(spheres, int) or isinstance(spheres, bool):
+        raise ValueError(f"{config_path} does not say how many spheres the policy controls")
+    return PolicyFacts(spheres, controller.get("flow_oracle") is True)
 
 
 def policy_directory(name: str) -> pathlib.Path:

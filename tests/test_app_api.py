@@ -26,6 +26,9 @@ def untrained(name: str) -> models.RecurrentConvController:
 def world(tmp_path, monkeypatch):
     # The API offers the shipped policies; here two untrained stand-ins take their names.
     monkeypatch.setattr("app.api.available_policies", lambda: ["move", "two_objects"])
+    monkeypatch.setattr(
+        "app.api.policies_for_task", lambda task, experiments: ["two_objects" if task == "two_objects" else "move"]
+    )
     runner = WorldRunner(CFG, task="move", load_policy=untrained, steps_per_second=20.0)
     store = RecordingStore(tmp_path / "recordings", max_bytes=50_000_000)
     recorder = Recorder(runner, store, max_frames=200)
@@ -58,7 +61,7 @@ def test_landing_page_info_and_docs(world):
 def test_state(world):
     client, _ = world
     state = client.get("/api/state").json()
-    assert state["task"] == "move" and state["policy"] == "move"
+    assert state["task"] == "move" and state["policy"] == "move" and state["policies"] == ["move"]
     assert len(state["positions"]) == 1 and len(state["goals"][0]) == 3
     assert np.array(state["emitter_outputs"]).shape == (8, 8)
     assert state["max_wind_speed"] == pytest.approx(CFG.max_wind_speed)
@@ -103,12 +106,14 @@ def test_set_task_and_policy(world):
     client, runner = world
     state = client.put("/api/task", json={"task": "two_objects"}).json()
     assert state["task"] == "two_objects" and len(state["positions"]) == 2 and state["policy"] == "two_objects"
+    assert state["policies"] == ["two_objects"]  # the list follows the task
     response = client.put("/api/task", json={"task": "juggle"})
     assert response.status_code == 422 and "keep" in response.text
     response = client.put("/api/policy", json={"policy": "move"})  # one sphere: cannot drive two objects
     assert response.status_code == 422 and "controls 1 sphere" in response.json()["detail"]
     response = client.put("/api/policy", json={"policy": "../../etc"})
     assert response.status_code == 422 and "unknown policy" in response.json()["detail"]
+    assert "those for task 'two_objects': ['two_objects']" in response.json()["detail"]
     client.put("/api/task", json={"task": "move"})
     assert client.put("/api/policy", json={"policy": "move"}).status_code == 200
     assert_still_running(runner)

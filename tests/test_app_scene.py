@@ -13,6 +13,7 @@ import sim
 from app.bench import SimulatedViewers
 from app.play import Playground, PlaygroundConfig
 from app.scene import domain_edges, emitter_layout
+from models import pretrained
 
 
 def untrained(name: str) -> models.RecurrentConvController:
@@ -118,3 +119,20 @@ def test_drag_callbacks_finishing_out_of_order_keep_the_last_position(playground
     # The drag is over, so a goal the world sets itself (the API, say) moves the gizmo again.
     playground.runner.set_goal(0, np.array([50.0, 60.0, 30.0]))
     assert wait_for(lambda: np.allclose(gizmo.position, [50.0, 60.0, 30.0])), "the gizmo stayed marked as dragged"
+
+
+def test_the_policy_list_follows_the_task_and_the_experiments_toggle(playground):
+    gui = playground.gui
+    assert gui.gui_policy.options[0] == "move" and "two_objects" not in gui.gui_policy.options
+    shipped = gui.gui_policy.options
+    gui.gui_experiments.value = True  # runs its callback, as a click in a viewer does
+    every = gui.gui_policy.options
+    assert every[: len(shipped)] == shipped and len(every) > len(shipped)
+    facts = [pretrained.policy_facts(pretrained.PRETRAINED_DIR / name) for name in every]
+    assert set(facts) == {pretrained.PolicyFacts(num_spheres=1, sees_flow=False)}  # no flow oracle
+    gui.gui_experiments.value = False
+    assert gui.gui_policy.options == shipped
+
+    playground.runner.set_task("two_objects")  # elsewhere (the API, say): the list catches up on refresh
+    assert wait_for(lambda: gui.gui_policy.options == ("two_objects",))
+    assert gui.gui_policy.value == "two_objects"

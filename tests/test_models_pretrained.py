@@ -1,13 +1,23 @@
 import dataclasses
 import json
+import os
 
 import pytest
 import torch
 
 import models
 import sim
+from models.ensemble import EnsemblePolicy
 from models.flow_oracle import FLOW_MAP_CHANNELS
-from models.pretrained import CONFIG_FILE, PRETRAINED_DIR, WEIGHTS_FILE, available, sim_mismatch
+from models.pretrained import (
+    CONFIG_FILE,
+    PRETRAINED_DIR,
+    WEIGHTS_FILE,
+    PolicyFacts,
+    available,
+    policy_facts,
+    sim_mismatch,
+)
 
 
 @pytest.fixture
@@ -43,6 +53,37 @@ def test_corrupt_config_names_the_file(saved):
     (path / CONFIG_FILE).write_text(json.dumps({"controller": {"hidden_channels": -3}}))
     with pytest.raises(ValueError, match="valid controller config"):
         models.load_pretrained(str(path))
+
+
+def test_policy_facts_come_from_the_config_files_and_follow_their_changes(saved, tmp_path):
+    _, path = saved
+    assert policy_facts(path) == PolicyFacts(num_spheres=1, sees_flow=False)
+    pair = [models.RecurrentConvController(models.ControllerConfig(num_spheres=2, hidden_channels=8))]
+    pair.append(models.RecurrentConvController(dataclasses.replace(pair[0].config, flow_oracle=True)))
+    models.save_policy(EnsemblePolicy(pair), tmp_path / "pair")
+    assert policy_facts(tmp_path / "pair") == PolicyFacts(num_spheres=2, sees_flow=True)  # from its members'
+
+    config = path / CONFIG_FILE
+    written = config.stat().st_mtime_ns
+
+    def rewrite(text: str) -> None:  # each rewrite a second after the last: file times may be coarser than a test
+        nonlocal written
+        config.write_text(text)
+        written += 10**9
+        os.utime(config, ns=(written, written))
+
+    data = json.loads(config.read_text())
+    data["controller"]["num_spheres"] = 3
+    rewrite(json.dumps(data))
+    assert policy_facts(path).num_spheres == 3
+    rewrite("{not json")
+    with pytest.raises(ValueError, match=f"{CONFIG_FILE} is not readable JSON"):
+        policy_facts(path)
+    rewrite(json.dumps({"training": {}}))
+    with pytest.raises(ValueError, match="does not say how many spheres"):
+        policy_facts(path)
+    with pytest.raises(ValueError, match="does not exist"):
+        policy_facts(tmp_path / "nothing")
 
 
 def test_mismatched_config_names_the_tensor(saved):
