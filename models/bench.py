@@ -3,7 +3,9 @@
 For each architecture asked for (M_theta x M_h x depth): its parameter count, forward ms per control step at
 batch 1 and at batch 16, and forward+backward ms per step over an unrolled window (the recurrent hidden state
 carried through it, as in training). Compare with the simulator's own cost (``fluid-streams bench``): the
-controller's share of a training iteration is what bounds its size.
+controller's share of a training iteration is what bounds its size. With ``--policies``, pretrained policies
+instead, as the playground runs them (batch 1, every member and symmetry): the policy's share of a playground
+step.
 """
 
 from __future__ import annotations
@@ -66,6 +68,31 @@ def measure(config: ControllerConfig, steps: int, window: int, repeats: int) -> 
     return row
 
 
+def measure_pretrained(name: str, steps: int, repeats: int) -> dict:
+    """Forward ms per step at batch 1 of a pretrained policy (by name or directory), as the playground runs it."""
+    from models import pretrained
+    from models.ensemble import EnsemblePolicy
+
+    try:
+        policy = pretrained.load_pretrained(name)
+    except ValueError as err:
+        raise SystemExit(f"bench-policy: {err}") from err
+    if policy.sees_flow:
+        raise SystemExit(f"bench-policy: policy {name!r} sees the fluid (a diagnostic); it is not run on its own")
+    controllers = len(policy.members) if isinstance(policy, EnsemblePolicy) else 1
+    return {
+        "policy": name,
+        "controllers": controllers,
+        "forward_ms_b1": statistics.median(forward_ms(policy, 1, steps) for _ in range(repeats)),
+    }
+
+
+def format_policy_table(rows: list[dict]) -> str:
+    lines = ["| policy | controllers | forward ms/step, B=1 |", "|---|---|---|"]
+    lines += [f"| {r['policy']} | {r['controllers']} | {r['forward_ms_b1']:.2f} |" for r in rows]
+    return "\n".join(lines)
+
+
 def format_table(rows: list[dict]) -> str:
     lines = [
         "| M_theta | M_h | depth | parameters | forward ms/step, B=1 | forward ms/step, B=16 | fwd+bwd ms/step, B=1 |",
@@ -85,9 +112,10 @@ def main(
     window: int = 80,
     repeats: int = 3,
     threads: int = 1,
+    policies: tuple[str, ...] = (),
     out: Path = Path("bench_policy.json"),
 ) -> None:
-    """Time the controller at several sizes.
+    """Time the controller at several sizes, or pretrained policies.
 
     Args:
         sizes: architectures as M_theta x M_h x depth (feature channels, hidden channels, residual blocks).
@@ -95,9 +123,17 @@ def main(
         window: recurrent steps unrolled for the forward+backward timing (training backpropagates 80).
         repeats: timings per number; the median is reported.
         threads: torch CPU threads.
+        policies: pretrained policies (names or directories) to time instead of the sizes, as the playground runs
+            them: forward at batch 1, with all their members and symmetries.
         out: JSON file for the rows.
     """
     torch.set_num_threads(threads)
+    if policies:
+        rows = [measure_pretrained(name, steps, repeats) for name in policies]
+        print(f"torch {torch.__version__}, {threads} thread(s), median of {repeats}\n")
+        print(format_policy_table(rows))
+        out.write_text(json.dumps({"threads": threads, "torch": torch.__version__, "rows": rows}, indent=2))
+        return
     rows = []
     for size in sizes:
         try:
