@@ -19,7 +19,9 @@ from pathlib import Path
 import torch
 import tyro
 
+from models import pretrained
 from models.controller import ControllerConfig, RecurrentConvController
+from models.ensemble import EnsemblePolicy
 
 
 def _inputs(batch: int, spheres: int, generator: torch.Generator):
@@ -70,9 +72,6 @@ def measure(config: ControllerConfig, steps: int, window: int, repeats: int) -> 
 
 def measure_pretrained(name: str, steps: int, repeats: int) -> dict:
     """Forward ms per step at batch 1 of a pretrained policy (by name or directory), as the playground runs it."""
-    from models import pretrained
-    from models.ensemble import EnsemblePolicy
-
     try:
         policy = pretrained.load_pretrained(name)
     except ValueError as err:
