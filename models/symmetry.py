@@ -115,6 +115,16 @@ class SymmetrisedPolicy(nn.Module):
         self.policy = policy
         self.symmetries = list(symmetries)
         self.training_info = getattr(policy, "training_info", {})
+        # _transform_vectors for every symmetry at once, as index, sign and shift tables: one batched op per
+        # input instead of a few small ones per symmetry, the per-step cost of a held world (the playground).
+        size = policy.config.scales.domain_size
+        axes = [[1, 0, 2] if s.swap_xy else [0, 1, 2] for s in self.symmetries]
+        signs = [[-1.0 if s.mirror_x else 1.0, -1.0 if s.mirror_y else 1.0, 1.0] for s in self.symmetries]
+        shifts = [[size if s.mirror_x else 0.0, size if s.mirror_y else 0.0, 0.0] for s in self.symmetries]
+        self.register_buffer("_sphere_order", torch.tensor([list(s.spheres) for s in self.symmetries]), False)
+        self.register_buffer("_axis_order", torch.tensor(axes), False)  # [S, 3]
+        self.register_buffer("_signs", torch.tensor(signs, dtype=torch.float64), False)  # [S, 3]
+        self.register_buffer("_shifts", torch.tensor(shifts, dtype=torch.float64), False)  # [S, 3]
 
     @property
     def config(self):
@@ -131,16 +141,11 @@ class SymmetrisedPolicy(nn.Module):
     def forward(self, positions, velocities, goals, h, flow=None):
         """positions, velocities, goals: [B, K, 3]; h: [S * B, C, G, G]; flow: None, or flow maps [B, 9, G, G]
         (models.flow_oracle) on the table -> outputs [B, G, G], h."""
-        size = self.config.scales.domain_size
-        frames = [
-            (
-                _transform_vectors(positions, s, size, is_position=True),
-                _transform_vectors(velocities, s, size, is_position=False),
-                _transform_vectors(goals, s, size, is_position=True),
-            )
-            for s in self.symmetries
-        ]
-        batched = [torch.cat(parts) for parts in zip(*frames)]  # 3 x [S * B, K, 3]
+        batched = [
+            self._in_frames(positions, is_position=True),
+            self._in_frames(velocities, is_position=False),
+            self._in_frames(goals, is_position=True),
+        ]  # 3 x [S * B, K, 3]
         seen = {}  # the controller API's four arguments only, unless the policy sees the fluid
         if flow is not None:
             seen["flow"] = torch.cat([_flow_to_frame(flow, s) for s in self.symmetries])  # [S * B, 9, G, G]
@@ -148,6 +153,16 @@ class SymmetrisedPolicy(nn.Module):
         per_symmetry = outputs.chunk(len(self.symmetries))
         back = [_outputs_to_table(u, s) for u, s in zip(per_symmetry, self.symmetries)]
         return torch.stack(back).mean(dim=0), h
+
+    def _in_frames(self, v: torch.Tensor, is_position: bool) -> torch.Tensor:
+        """v [B, K, 3] on the table -> [S * B, K, 3]: _transform_vectors for each symmetry, concatenated."""
+        b, k = v.shape[:2]
+        spheres = self._sphere_order[:, None, :, None].expand(-1, b, -1, 3)  # [S, B, K, 3]
+        axes = self._axis_order[:, None, None, :].expand(-1, b, k, -1)  # [S, B, K, 3]
+        turned = v[None].expand(len(self.symmetries), -1, -1, -1).gather(2, spheres).gather(3, axes)
+        shifts = self._shifts if is_position else torch.zeros_like(self._shifts)  # + 0 as there: -0.0 -> 0.0
+        moved = turned * self._signs.to(v.dtype)[:, None, None] + shifts.to(v.dtype)[:, None, None]
+        return moved.reshape(-1, k, 3)
 
     def shifted_traces(self, h: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
         """h [S * B, C, G, G] with every copy's output traces moved by `shift` [B, G, G] (on the table), seen in

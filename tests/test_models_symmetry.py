@@ -161,3 +161,16 @@ def test_a_symmetrised_policy_saves_loads_and_exports_as_a_pretrained_one(tmp_pa
         symmetry.main(policy="plain", task="keep", export="plain_sym")
     with pytest.raises(ValueError, match="already"):
         symmetry.main(policy="plain_sym", task="keep", export="twice")
+
+
+@pytest.mark.parametrize("spheres, fixed_goals", [(1, None), (2, TWO_GOALS)])
+def test_the_batched_frames_are_each_symmetry_s_transform_exactly(spheres, fixed_goals):
+    symmetries = task_symmetries(spheres, fixed_goals)
+    symmetrised = SymmetrisedPolicy(RecurrentConvController(ControllerConfig(num_spheres=spheres)), symmetries)
+    positions, velocities, _ = _states(3, spheres, seed=2)
+    velocities[0, 0, 0] = 0.0  # mirrored to -0.0 and back to 0.0 by the + 0 shift, as one symmetry at a time does
+    for v, is_position in ((positions, True), (velocities, False), (positions.float(), True)):
+        one_at_a_time = torch.cat([_transform_vectors(v, s, 100.0, is_position) for s in symmetries])
+        batched = symmetrised._in_frames(v, is_position)
+        assert batched.dtype == v.dtype and torch.equal(batched, one_at_a_time)
+        assert torch.equal(batched.signbit(), one_at_a_time.signbit())
