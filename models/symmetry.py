@@ -157,11 +157,12 @@ class SymmetrisedPolicy(nn.Module):
     def _in_frames(self, v: torch.Tensor, is_position: bool) -> torch.Tensor:
         """v [B, K, 3] on the table -> [S * B, K, 3]: _transform_vectors for each symmetry, concatenated."""
         b, k = v.shape[:2]
-        spheres = self._sphere_order[:, None, :, None].expand(-1, b, -1, 3)  # [S, B, K, 3]
-        axes = self._axis_order[:, None, None, :].expand(-1, b, k, -1)  # [S, B, K, 3]
+        # .to(v): a wrapper built around a controller already on the GPU holds its tables on the CPU.
+        spheres = self._sphere_order.to(v.device)[:, None, :, None].expand(-1, b, -1, 3)  # [S, B, K, 3]
+        axes = self._axis_order.to(v.device)[:, None, None, :].expand(-1, b, k, -1)  # [S, B, K, 3]
         turned = v[None].expand(len(self.symmetries), -1, -1, -1).gather(2, spheres).gather(3, axes)
         shifts = self._shifts if is_position else torch.zeros_like(self._shifts)  # + 0 as there: -0.0 -> 0.0
-        moved = turned * self._signs.to(v.dtype)[:, None, None] + shifts.to(v.dtype)[:, None, None]
+        moved = turned * self._signs.to(v)[:, None, None] + shifts.to(v)[:, None, None]
         return moved.reshape(-1, k, 3)
 
     def shifted_traces(self, h: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
