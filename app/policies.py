@@ -42,6 +42,19 @@ def available_policies() -> list[str]:
     return pretrained.available()
 
 
+def why_it_cannot_drive(name: str, task: str, spheres: int | None, sees_flow: bool) -> str | None:
+    """Why policy `name`, controlling `spheres` spheres (None: unknown) and maybe seeing the fluid, cannot drive
+    `task` in the playground, or None if it can: the one rule for the policy list and for a switch of policy."""
+    if sees_flow:
+        return (
+            f"policy '{name}' sees the fluid (flow_oracle, a diagnostic of models/EXPERIMENTS.md); the "
+            "playground runs only policies that see the spheres' state"
+        )
+    if spheres is not None and spheres != SPHERES_PER_TASK[task]:
+        return f"policy '{name}' controls {spheres} sphere(s) but task '{task}' has {SPHERES_PER_TASK[task]}"
+    return None
+
+
 def policies_for_task(task: str, experiments: bool = False) -> list[str]:
     """The policies the playground can run on `task`: those that control its number of spheres and see only the
     spheres' state. The shipped ones, the task's own first, or with `experiments` every one under
@@ -57,7 +70,7 @@ def policies_for_task(task: str, experiments: bool = False) -> list[str]:
             facts = pretrained.policy_facts(pretrained.PRETRAINED_DIR / name)
         except ValueError:
             continue
-        if facts.num_spheres == SPHERES_PER_TASK[task] and not facts.sees_flow:
+        if why_it_cannot_drive(name, task, facts.num_spheres, facts.sees_flow) is None:
             fitting.append(name)
     shipped = sorted((name for name in fitting if name in SHIPPED_POLICIES), key=lambda n: n != DEFAULT_POLICY[task])
     return shipped + [name for name in fitting if name not in SHIPPED_POLICIES] if experiments else shipped

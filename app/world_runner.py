@@ -27,6 +27,7 @@ from app.policies import (
     Policy,
     PolicyLoader,
     load_pretrained_policy,
+    why_it_cannot_drive,
 )
 from app.snapshot import History, Snapshot
 
@@ -302,16 +303,9 @@ class WorldRunner:
         return getattr(config, "num_spheres", None)
 
     def _checked_policy(self, policy: Policy, name: str, task: str) -> Policy:
-        if getattr(policy, "sees_flow", False):
-            raise ValueError(
-                f"policy '{name}' sees the fluid (flow_oracle, a diagnostic of models/EXPERIMENTS.md); the "
-                "playground runs only policies that see the spheres' state"
-            )
-        controls = self._policy_controls(policy)
-        if controls is not None and controls != SPHERES_PER_TASK[task]:
-            raise ValueError(
-                f"policy '{name}' controls {controls} sphere(s) but task '{task}' has {SPHERES_PER_TASK[task]}"
-            )
+        reason = why_it_cannot_drive(name, task, self._policy_controls(policy), getattr(policy, "sees_flow", False))
+        if reason is not None:
+            raise ValueError(reason)
         return policy
 
     def _start_positions(self, task: str, goals: np.ndarray) -> np.ndarray:
