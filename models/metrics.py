@@ -143,6 +143,25 @@ def path_after_arrival_by_axis(
     return torch.where(arrived, horizontal, nan), torch.where(arrived, vertical, nan)
 
 
+def path_after_arrival_by_phase(
+    positions: torch.Tensor, goals: torch.Tensor, radius: float = WITHIN, settle_steps: int = 100
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(settling, holding), each [B, K]: the path travelled in the `settle_steps` steps from the first step
+    within `radius` of the goal, and from then to the end (domain units; NaN for a sphere that never arrives).
+    Tells an arrived sphere's closing in on its goal, which a faster approach would shorten, from its drift
+    while held; the two add up to path_split_at_arrival's length."""
+    if settle_steps < 0:
+        raise ValueError(f"settle_steps must be >= 0, got {settle_steps}")
+    steps = (positions[:, 1:] - positions[:, :-1]).norm(dim=-1)  # [B, T, K]
+    arrived, arrival, before = _steps_before_arrival(positions, goals, radius)
+    step_index = torch.arange(steps.shape[1], device=positions.device)[None, :, None]  # [1, T, 1]
+    holding_steps = step_index >= arrival[:, None] + settle_steps  # [B, T, K]
+    settling = (steps * (~before & ~holding_steps)).sum(dim=1)
+    holding = (steps * holding_steps).sum(dim=1)
+    nan = torch.full_like(settling, math.nan)
+    return torch.where(arrived, settling, nan), torch.where(arrived, holding, nan)
+
+
 def emitted_volume(outputs: torch.Tensor) -> torch.Tensor:
     """[B]: mean emitter output over the episode and the 64 emitters (1 = every emitter full on)."""
     return outputs.flatten(1).mean(dim=1)

@@ -78,6 +78,9 @@ def summarise(
         horizontal, vertical = metrics.path_after_arrival_by_axis(positions, goals)
         summary["path_after_arrival_horizontal"] = _stats(horizontal.flatten())
         summary["path_after_arrival_vertical"] = _stats(vertical.flatten())
+        settling, holding = metrics.path_after_arrival_by_phase(positions, goals)
+        summary["path_after_arrival_settling"] = _stats(settling.flatten())  # its first 100 steps
+        summary["path_after_arrival_holding"] = _stats(holding.flatten())
         # The paper's paths may be recorded frames, not steps: does the excess outlast a coarser sampling?
         summary["path_excess_percent_sampled_every"] = {
             str(every): _stats(metrics.path_excess_percent(metrics.sampled_every(positions, every)).flatten())

@@ -49,6 +49,22 @@ def test_path_after_arrival_splits_into_drift_and_bobbing():
     assert all(math.isnan(v.item()) for v in metrics.path_after_arrival_by_axis(never, goal))
 
 
+def test_path_after_arrival_splits_into_settling_and_holding():
+    goal = torch.tensor([[[10.0, 0.0, 10.0]]], dtype=torch.float64)
+    # Arrival at step 2 (4 units out); 2 settling steps of 1 and 2 units, then 2 held steps of 0.5 each.
+    traj = path([0, 0, 10], [3, 0, 10], [6, 0, 10], [7, 0, 10], [9, 0, 10], [9, 0.5, 10], [9, 0, 10])
+    settling, holding = metrics.path_after_arrival_by_phase(traj, goal, settle_steps=2)
+    assert settling.item() == pytest.approx(3.0) and holding.item() == pytest.approx(1.0)
+    after_arrival = metrics.path_split_at_arrival(traj, goal)[1]
+    assert (settling + holding).item() == pytest.approx(after_arrival.item())
+    settling, holding = metrics.path_after_arrival_by_phase(traj, goal, settle_steps=100)  # beyond the end
+    assert settling.item() == pytest.approx(4.0) and holding.item() == 0.0
+    never = path([0, 0, 10], [1, 0, 10])
+    assert all(math.isnan(v.item()) for v in metrics.path_after_arrival_by_phase(never, goal))
+    with pytest.raises(ValueError, match="settle_steps must be >= 0"):
+        metrics.path_after_arrival_by_phase(traj, goal, settle_steps=-1)
+
+
 def test_sampling_a_path_coarser_keeps_its_ends_and_drops_its_zigzag():
     zigzag = path([0, 0, 10], [1, 1, 10], [2, 0, 10], [3, 1, 10], [4, 0, 10])
     assert metrics.path_excess_percent(zigzag).item() == pytest.approx(100 * (math.sqrt(2) - 1))
