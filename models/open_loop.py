@@ -21,6 +21,14 @@ metric counts after arrival. Writes results/open_loop/<task>_stillness.json.
 `--objective sides` (two_objects only) counts instead how far each sphere is short of its side (x <= 15 for
 sphere 1, x >= 85 for sphere 2), beyond `margin` units, at every step: can any sequence of outputs bring a pair
 that the policy does not, past each other and onto their sides? Writes results/open_loop/two_objects_sides.json.
+
+    fluid-streams open-loop --task move --objective excess --episodes 0 2 3 9 --steps 600 --settle-steps 300
+
+`--objective excess` (one-sphere tasks) weighs the path excess itself, as `fluid-streams eval` measures it (the
+whole path against the straight line from its first point to its last, in %), and the straying only from step
+`settle_steps` on, by when the sphere should have arrived: how straight can any sequence of outputs bring a
+sphere to its goal and hold it there? Its reported max distance counts from step `settle_steps` on too. Writes
+results/open_loop/<task>_excess.json.
 """
 
 from __future__ import annotations
@@ -74,6 +82,15 @@ def path_after(positions: torch.Tensor, settle_steps: int) -> torch.Tensor:
     return (moves.pow(2).sum(dim=-1) + 1e-12).sqrt().sum(dim=(1, 2))
 
 
+def path_excess_percent(start: torch.Tensor, positions: torch.Tensor) -> torch.Tensor:
+    """[B]: metrics.path_excess_percent of the path from `start` [B, K, 3] through `positions` [B, T, K, 3],
+    summed over the spheres, its step lengths smoothed as path_after's."""
+    path = torch.cat([start[:, None], positions], dim=1)  # [B, T + 1, K, 3]
+    length = (path.diff(dim=1).pow(2).sum(dim=-1) + 1e-12).sqrt().sum(dim=1)  # [B, K]
+    straight = (path[:, -1] - path[:, 0]).norm(dim=-1).clamp_min(1e-6)  # [B, K]
+    return (100.0 * (length / straight - 1.0)).sum(dim=1)
+
+
 def main(
     task: str = "keep",
     episodes: tuple[int, ...] = (0,),
@@ -81,7 +98,7 @@ def main(
     iterations: int = 30,
     lr: float = 0.05,
     margin: float = 2.5,
-    objective: Literal["straying", "stillness", "sides"] = "straying",
+    objective: Literal["straying", "stillness", "excess", "sides"] = "straying",
     settle_steps: int = 50,
     policy: str = "",
     resolution: int = 32,
@@ -100,9 +117,10 @@ def main(
         margin: distance to the goal (domain units) from which straying is penalised; for "sides", how far
             beyond its side a sphere is asked to go.
         objective: "straying" (distance beyond the margin), "stillness" (that plus the path length travelled
-            after `settle_steps`) or "sides" (two_objects: each sphere's shortfall of its side).
+            after `settle_steps`), "excess" (the path excess in %, plus the distance beyond the margin from
+            `settle_steps` on) or "sides" (two_objects: each sphere's shortfall of its side).
         settle_steps: steps at the start whose motion the path after settling leaves out (the stillness term;
-            reported for the one-sphere objectives).
+            reported for the one-sphere objectives), and whose straying the excess objective leaves out.
         policy: warm-start policy (pretrained name or directory); "" uses the task's.
         resolution: simulation grid (the evaluation's 32).
         seed: the evaluation's episode seed.
@@ -136,7 +154,8 @@ def main(
     logits = torch.logit(policy_outputs.clamp(1e-3, 1 - 1e-3)).requires_grad_(True)
     optimiser = torch.optim.Adam([logits], lr=lr)
     goals = drawn.goals.to(world.device, world.dtype)
-    began, history, paths = time.monotonic(), [], []
+    start = drawn.positions.to(world.device, world.dtype)
+    began, history, paths, excesses = time.monotonic(), [], [], []
     for iteration in range(iterations + 1):
         positions = held_positions(world, drawn, logits)  # [B, T, K, 3]
         if objective == "sides":
@@ -145,11 +164,23 @@ def main(
             loss = sides_loss(positions, margin)
         else:
             distances = (positions - goals[:, None]).norm(dim=-1)  # [B, T, 1]
+            if objective == "excess":
+                distances = distances[:, settle_steps:]  # the way there is the excess term's
             path = path_after(positions, settle_steps)  # [B]
+            excess = path_excess_percent(start, positions)  # [B]
             history.append([round(d, 2) for d in distances.detach().amax(dim=(1, 2)).tolist()])
             paths.append([round(p, 3) for p in path.detach().tolist()])
-            print(f"iteration {iteration:3d}  max distance {history[-1]}  path after settling {paths[-1]}", flush=True)
-            loss = straying_loss(distances, margin) + (path if objective == "stillness" else 0.0)
+            excesses.append([round(e, 2) for e in excess.detach().tolist()])
+            print(
+                f"iteration {iteration:3d}  max distance {history[-1]}  path after settling {paths[-1]}  "
+                f"path excess % {excesses[-1]}",
+                flush=True,
+            )
+            loss = straying_loss(distances, margin)
+            if objective == "stillness":
+                loss = loss + path
+            elif objective == "excess":
+                loss = loss + excess
         if iteration == iterations:
             break
         optimiser.zero_grad()
@@ -189,6 +220,9 @@ def main(
             "policy_path_after_settling": paths[0],
             "optimised_path_after_settling": paths[-1],
             "path_after_settling_by_iteration": paths,
+            "policy_path_excess_percent": excesses[0],
+            "optimised_path_excess_percent": excesses[-1],
+            "path_excess_percent_by_iteration": excesses,
         }
     suffix = "" if objective == "straying" else f"_{objective}"
     out_path = pathlib.Path(out) if out else RESULTS_DIR / "open_loop" / f"{task}{suffix}.json"

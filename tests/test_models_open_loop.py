@@ -2,7 +2,7 @@ import pytest
 import torch
 
 import sim
-from models import open_loop
+from models import metrics, open_loop
 from models.tasks import Episodes
 
 
@@ -99,3 +99,23 @@ def test_the_stillness_objective_reports_the_path_after_settling(tmp_path):
     # each objective does better at what it weighs: the path after settling, the distance to the goal
     assert result["optimised_path_after_settling"][0] < straying["optimised_path_after_settling"][0]
     assert straying["optimised_max_distance"][0] < result["optimised_max_distance"][0]
+
+
+def test_the_excess_objective_straightens_the_path(tmp_path):
+    out = tmp_path / "move_excess.json"
+    run = dict(task="move", episodes=(0,), steps=24, settle_steps=12, iterations=4, lr=0.3, resolution=8, threads=1)
+    result = open_loop.main(**run, objective="excess", out=str(out))
+    assert out.exists() and result["objective"] == "excess"
+    assert len(result["path_excess_percent_by_iteration"]) == 5
+    assert result["policy_path_excess_percent"] == result["path_excess_percent_by_iteration"][0]
+    assert result["optimised_path_excess_percent"][0] < result["policy_path_excess_percent"][0]
+
+
+def test_the_open_loop_path_excess_is_the_evaluation_s():
+    start = torch.tensor([[[0.0, 0.0, 10.0]]], dtype=torch.float64)
+    positions = torch.tensor([[[[3.0, 0.0, 10.0]], [[3.0, 4.0, 10.0]]]], dtype=torch.float64)  # an L: 7 against 5
+    assert open_loop.path_excess_percent(start, positions).item() == pytest.approx(40.0, abs=1e-4)
+    full = torch.cat([start[:, None], positions], dim=1)
+    assert open_loop.path_excess_percent(start, positions).item() == pytest.approx(
+        metrics.path_excess_percent(full).item(), abs=1e-4
+    )
