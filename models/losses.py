@@ -34,6 +34,11 @@ sees an arrived sphere's slow drift (a few units over hundreds of steps), which 
 the goal with a force sigma * |v| / R per step, against the distance term's 1 (absolute norm), and at sigma 300,
 R 10 and an arrived sphere's |v| of about 0.05 units per time the push is the stronger (models/EXPERIMENTS.md);
 detached, the term asks only for a slower sphere.
+`--straightness S` adds S * (sum_k |x_k - x_{k-1}| - |x_N - x_0|) per sphere, x_0 its position at the window's
+start (not in the paper; 0 by default): the window's detour, the path excess in units. Unlike the stillness
+term it does not charge a sphere for moving straight, at its goal or far from it, only for turning, and it
+counts everywhere: after arriving, the shipped move's spheres still close in on their goals for about 100 steps
+along curved paths (4.0 units, median, where 2.4 would do), then drift while held (2.8 units).
 `--passing P` adds (P / N) * sum_k max(W - s_k, 0)^2 per pair of spheres not yet past each other, W =
 `--passing-width`, s_k their separation across x (in y and z; not in the paper; 0 by default): two_objects fails
 mostly where the spheres start crossed and head-on, less than a diameter apart in y, and its distance terms pull
@@ -104,6 +109,12 @@ def stillness_term(
     speed_squared = (velocities**2).sum(dim=-1)  # [B, K]
     speed = speed_squared if cfg.stillness_norm == "squared" else speed_squared.clamp_min(1e-12).sqrt()
     return (nearness * speed).sum(dim=1)
+
+
+def step_length(before: torch.Tensor, after: torch.Tensor) -> torch.Tensor:
+    """[B, K]: |after - before| per sphere for positions [B, K, 3], smoothed at zero (sqrt(|dx|^2 + 1e-12)) so that
+    a sphere at rest has a gradient."""
+    return (((after - before) ** 2).sum(dim=-1) + 1e-12).sqrt()
 
 
 def flow_energy_term(state: sim.SimState, max_emitter_speed: float) -> torch.Tensor:

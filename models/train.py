@@ -10,9 +10,9 @@ eq. (loss) through the last `backprop_steps` (truncated BPTT):
     L = |x_N - g|^2 + alpha * sum_k |x_k - g|^2 + beta * sum_k |u_k|^2,   alpha = w / N, w = 1,
 
 summed over spheres, averaged over the batch, k running over the backpropagated window of N steps. That loss and
-the shaping terms of `--distance-norm`, `--path-weight`, `--energy-norm`, `--smoothness`, `--excursion`,
-`--stillness`, `--passing`, `--ceiling`, `--flow-energy` and `--goal-error` are described in models.losses; the
-flags below change the episodes and how the run trains.
+the shaping terms of `--distance-norm`, `--path-weight`, `--energy-norm`, `--smoothness`, `--straightness`,
+`--excursion`, `--stillness`, `--passing`, `--ceiling`, `--flow-energy` and `--goal-error` are described in
+models.losses; the flags below change the episodes and how the run trains.
 `--head-on-share S` moves sphere 2 of a share S of the training starts level with sphere 1 in y (models.tasks),
 for more of those crossings.
 `--goal-margin m` draws the training goals from the goal box widened by m units in x, y and at the top (not in
@@ -109,13 +109,18 @@ def _episode_loss(
     crowding = torch.zeros_like(path)  # sum_k passing_term, [B]
     height = torch.zeros_like(path)  # sum_k max(z_k - ceiling_height, 0)^2, [B]
     flow = torch.zeros_like(path)  # sum_k flow_energy_term, [B]
+    travelled = torch.zeros_like(path)  # sum_k |x_k - x_{k-1}|, [B]
+    window_start = state.positions  # [B, K, 3]
     changes = 0  # terms in those sums: one fewer than the window's steps without a warm-up
     for _ in range(window):
         seen = flow_inputs(module, world, state)  # none unless the policy sees the fluid (models.flow_oracle)
         outputs, h = policy(state.positions, state.velocities, goals, h, **seen)  # [B, G, G]
         # Only the simulator step is recomputed: DDP's forward must not rerun inside the backward pass.
+        before = state.positions
         state = advance(world, state, outputs, recompute=cfg.recompute_physics)
         squared = ((state.positions - goals) ** 2).sum(dim=-1)  # [B, K]
+        if cfg.straightness > 0:
+            travelled = travelled + losses.step_length(before, state.positions).sum(dim=1)
         path = path + losses.goal_error_term(state.positions, goals, cfg).sum(dim=1)
         if cfg.excursion > 0:  # the clamp keeps the norm's gradient finite at the goal itself
             beyond = torch.relu(squared.clamp_min(1e-12).sqrt() - cfg.excursion_radius)
@@ -144,6 +149,9 @@ def _episode_loss(
         + cfg.ceiling * height
         + cfg.flow_energy * flow
     )
+    if cfg.straightness > 0:  # a length, as the final distance is: not divided by the window
+        shortcut = losses.step_length(window_start, state.positions).sum(dim=1)  # [B]
+        final = final + cfg.straightness * (travelled - shortcut)
     loss = (final + (cfg.path_weight * path + shaping) / window + beta * energy + cfg.smoothness * change).mean()
     return loss, (state.positions - goals).detach().norm(dim=-1), volume / window, change_mean / max(changes, 1)
 
@@ -341,6 +349,7 @@ def main(task: str = "move", config: Annotated[TrainConfig, tyro.conf.OmitArgPre
                             "stillness": [cfg.stillness, cfg.stillness_radius],
                             "stillness_norm": cfg.stillness_norm,
                             "stillness_detach": cfg.stillness_detach,
+                            "straightness": cfg.straightness,
                             "kick_speed": cfg.kick_speed,
                             "passing": [cfg.passing, cfg.passing_width],
                             "ceiling": [cfg.ceiling, cfg.ceiling_height],

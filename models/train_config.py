@@ -70,6 +70,7 @@ class TrainConfig:
     stillness_radius: float = 10.0  # distance from the goal, units, within which the stillness term counts
     stillness_norm: Literal["squared", "absolute"] = "squared"  # weigh |v_k|^2, or |v_k| (the path length)
     stillness_detach: bool = False  # no gradient through the weight max(1 - |x_k - g| / R, 0): it pushes outward
+    straightness: float = 0.0  # weight lambda of the window's detour: sum_k |x_k - x_{k-1}| - |x_N - x_0|
     passing: float = 0.0  # weight P of (1/N) sum_k max(passing_width - s_k, 0)^2, s_k: separation in y, z of a
     # pair of spheres not yet past each other in x (passing_term)
     passing_width: float = 25.0  # the separation across x, units, that a crossing pair is asked for (2 radii + 5)
@@ -114,7 +115,15 @@ class TrainConfig:
             raise ValueError("need 1 <= backprop_steps <= min_steps <= max_steps")
         if self.goal_error not in ("distance", "side"):
             raise ValueError(f"goal_error must be 'distance' or 'side', got '{self.goal_error}'")
-        for weight in ("side_margin", "path_weight", "smoothness", "ceiling", "flow_energy", "kick_speed"):
+        for weight in (
+            "side_margin",
+            "path_weight",
+            "smoothness",
+            "straightness",
+            "ceiling",
+            "flow_energy",
+            "kick_speed",
+        ):
             if not getattr(self, weight) >= 0:  # `not >=` also refuses NaN
                 raise ValueError(f"{weight} must be >= 0, got {getattr(self, weight)}")
         if not self.distance_smoothing > 0:

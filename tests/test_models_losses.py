@@ -59,6 +59,25 @@ def test_absolute_energy_norm_penalises_the_emitted_volume_itself():
         train.main("move", train.TrainConfig(energy_norm="cubed", **TINY))
 
 
+def test_straightness_adds_the_window_s_detour_in_proportion_to_its_weight():
+    plain, once, twice = (shaped_loss("keep", straightness=weight) for weight in (0.0, 1.0, 2.0))
+    assert once > plain  # the sphere is pushed about: its path is longer than its displacement
+    assert twice - plain == pytest.approx(2 * (once - plain), rel=1e-2)  # the loss is float32: 1e-6 of 12
+    with pytest.raises(ValueError, match="straightness must be >= 0"):
+        train.main("move", train.TrainConfig(straightness=-1.0, **TINY))
+
+
+def test_a_step_s_length_is_its_norm_with_a_gradient_at_rest():
+    before = torch.tensor([[[0.0, 0.0, 10.0]]], dtype=torch.float64, requires_grad=True)
+    assert losses.step_length(before, before + torch.tensor([3.0, 4.0, 0.0], dtype=torch.float64)).item() == (
+        pytest.approx(5.0)
+    )
+    at_rest = losses.step_length(before, before.detach().clone().requires_grad_(True))
+    assert at_rest.item() == pytest.approx(1e-6)
+    (gradient,) = torch.autograd.grad(at_rest.sum(), before)
+    assert torch.isfinite(gradient).all()
+
+
 def test_excursion_adds_a_penalty_only_beyond_its_radius():
     def loss(excursion, radius=0.0):  # move starts on the table, far from the goal
         return shaped_loss("move", excursion=excursion, excursion_radius=radius)
