@@ -22,13 +22,14 @@ metric counts after arrival. Writes results/open_loop/<task>_stillness.json.
 sphere 1, x >= 85 for sphere 2), beyond `margin` units, at every step: can any sequence of outputs bring a pair
 that the policy does not, past each other and onto their sides? Writes results/open_loop/two_objects_sides.json.
 
-    fluid-streams open-loop --task move --objective excess --episodes 0 2 3 9 --steps 600 --settle-steps 300
+    fluid-streams open-loop --task move --objective excess --episodes 0 2 3 9 --steps 350 --settle-steps 250
 
 `--objective excess` (one-sphere tasks) weighs the path excess itself, as `fluid-streams eval` measures it (the
 whole path against the straight line from its first point to its last, in %), and the straying only from step
 `settle_steps` on, by when the sphere should have arrived: how straight can any sequence of outputs bring a
-sphere to its goal and hold it there? Its reported max distance counts from step `settle_steps` on too. Writes
-results/open_loop/<task>_excess.json.
+sphere to its goal and hold it there? Its reported max distance counts from step `settle_steps` on too. Run with
+`--iterations 40 --lr 0.01` (models/EXPERIMENTS.md): over 600 steps at the default lr of 0.05 the optimiser
+diverges. Writes results/open_loop/<task>_excess.json.
 """
 
 from __future__ import annotations
