@@ -112,8 +112,8 @@ def stillness_term(
 
 
 def step_length(before: torch.Tensor, after: torch.Tensor) -> torch.Tensor:
-    """[B, K]: |after - before| per sphere for positions [B, K, 3], smoothed at zero (sqrt(|dx|^2 + 1e-12)) so that
-    a sphere at rest has a gradient."""
+    """|after - before| per sphere, [..., K] for positions [..., K, 3], smoothed at zero (sqrt(|dx|^2 + 1e-12)) so
+    that a sphere at rest has a gradient."""
     return (((after - before) ** 2).sum(dim=-1) + 1e-12).sqrt()
 
 

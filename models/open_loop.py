@@ -45,6 +45,7 @@ import tyro
 import sim
 from models import metrics
 from models.evaluate import EVAL_SEED, RESULTS_DIR, rollout, start_state
+from models.losses import step_length
 from models.pretrained import load_pretrained
 from models.tasks import Episodes, get_task, sample_episodes
 from sim.rollout import advance
@@ -79,15 +80,15 @@ def path_after(positions: torch.Tensor, settle_steps: int) -> torch.Tensor:
     Measured as metrics.path_excess_percent measures a path, step by step; smoothed at rest (sqrt(|dx|^2 + 1e-12))
     so that a sphere at rest has a gradient.
     """
-    moves = positions[:, settle_steps:].diff(dim=1)  # [B, T - settle_steps - 1, K, 3]
-    return (moves.pow(2).sum(dim=-1) + 1e-12).sqrt().sum(dim=(1, 2))
+    held = positions[:, settle_steps:]  # [B, T - settle_steps, K, 3]
+    return step_length(held[:, :-1], held[:, 1:]).sum(dim=(1, 2))
 
 
 def path_excess_percent(start: torch.Tensor, positions: torch.Tensor) -> torch.Tensor:
     """[B]: metrics.path_excess_percent of the path from `start` [B, K, 3] through `positions` [B, T, K, 3],
-    summed over the spheres, its step lengths smoothed as path_after's."""
+    summed over the spheres, its step lengths smoothed at rest (losses.step_length)."""
     path = torch.cat([start[:, None], positions], dim=1)  # [B, T + 1, K, 3]
-    length = (path.diff(dim=1).pow(2).sum(dim=-1) + 1e-12).sqrt().sum(dim=1)  # [B, K]
+    length = step_length(path[:, :-1], path[:, 1:]).sum(dim=1)  # [B, K]
     straight = (path[:, -1] - path[:, 0]).norm(dim=-1).clamp_min(1e-6)  # [B, K]
     return (100.0 * (length / straight - 1.0)).sum(dim=1)
 
