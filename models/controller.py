@@ -38,8 +38,10 @@ from models.features import (
     MAPS_PER_SPHERE,
     FeatureScales,
     observation_maps,
+    pursued_goals,
     reach_gate,
     reach_lift,
+    updated_lines,
 )
 from models.flow_oracle import FLOW_MAP_CHANNELS
 
@@ -77,6 +79,13 @@ class ControllerConfig:
     # a diagnostic, not a policy of the task: it is also given the fluid's velocity per tile column and height band
     # (models.flow_oracle.flow_maps) as a further input, through a convolution of its own
     flow_oracle: bool = False
+    # > 0: the goal the policy sees runs this far ahead of the sphere (domain units) along the straight line from
+    # where it stood when its goal was set (features.pursued_goals; models.pursuit), the line carried in the
+    # hidden state; 0: the goal itself
+    pursuit_lead: float = 0.0
+    # in [0, 1): the share of each emitter's last output in its next, an exponential filter (models.pursuit), the
+    # last outputs carried in the hidden state; 0: none
+    output_smoothing: float = 0.0
     scales: FeatureScales = dataclasses.field(default_factory=FeatureScales)  # observation geometry/scales
 
     def __post_init__(self) -> None:
@@ -97,6 +106,8 @@ class ControllerConfig:
             (self.emitter_reach_lift_ramp > 0.0, "emitter_reach_lift_ramp must be > 0"),
             (all(tau >= 1.0 for tau in self.output_traces), "every output trace's time constant must be >= 1 step"),
             (all(tau >= 1.0 for tau in self.error_averages), "every error average's time constant must be >= 1 step"),
+            (self.pursuit_lead >= 0.0, "pursuit_lead must be >= 0 (0: the goal itself)"),
+            (0.0 <= self.output_smoothing < 1.0, "output_smoothing must be in [0, 1) (0: none)"),
             (
                 self.norm_groups >= 1 and self.feature_channels % self.norm_groups == 0,
                 "feature_channels must be a multiple of norm_groups",
@@ -130,10 +141,16 @@ class ControllerConfig:
         return 3 * self.num_spheres + 1 if self.velocity_changes else 0
 
     @property
+    def line_channels(self) -> int:
+        """Hidden-state channels of the pursued lines: each sphere's start (x, y, z), its goal, then 1 once held."""
+        return 6 * self.num_spheres + 1 if self.pursuit_lead > 0 else 0
+
+    @property
     def state_channels(self) -> int:
         """Channels of the hidden state as the policy passes it on: M_h, one per output trace, the error averages,
-        the last velocities."""
-        return self.hidden_channels + len(self.output_traces) + self.average_channels + self.change_channels
+        the last velocities, the pursued lines, the last outputs."""
+        parts = (self.hidden_channels, len(self.output_traces), self.average_channels, self.change_channels)
+        return sum(parts) + self.line_channels + (1 if self.output_smoothing > 0 else 0)
 
 
 class ConvBlock(nn.Module):
@@ -239,7 +256,8 @@ class RecurrentConvController(nn.Module):
 
     def initial_hidden(self, batch_size: int, device=None, dtype=None) -> torch.Tensor:
         """h_0: [batch_size, state_channels, G, G], every element 1/sqrt(M_h), the traces' 0 (nothing emitted),
-        the error averages' 0 (no error seen), the last velocities' 0 (none seen yet)."""
+        the error averages' 0 (no error seen), the last velocities' and the lines' 0 (none seen yet), the last
+        outputs' 0 (every emitter off)."""
         param = self.stem.weight
         c = self.config
         g = c.scales.grid
@@ -287,13 +305,18 @@ class RecurrentConvController(nn.Module):
                 "the flow maps at every step (models.flow_oracle.flow_inputs)"
             )
         param = self.stem.weight
+        h, traces, averages, last, lines, last_outputs = self._state_parts(h)
+        if c.pursuit_lead > 0:
+            positions, goals = positions.to(param.device, param.dtype), goals.to(param.device, param.dtype)
+            starts, held = updated_lines(lines[..., 0, 0], positions, goals)  # [B, K, 3], [B, 6K + 1]
+            goals = pursued_goals(positions, starts, goals, c.pursuit_lead)
+            lines = held[..., None, None].expand_as(lines)
         maps = observation_maps(
             *(t.to(param.device, param.dtype) for t in (positions, velocities, goals)), c.scales, c.error_maps
         )  # [B, 7K (+ 5K), G, G]
         seen = MAPS_PER_SPHERE * c.num_spheres
         maps, errors = maps[:, :seen], maps[:, seen:]  # [B, 7K, G, G], [B, 5K or 0, G, G]
         masks = maps[:, ::MAPS_PER_SPHERE]  # [B, K, G, G]: each sphere's maps begin with its footprint mask
-        h, traces, averages, last = self._state_parts(h)
         x = torch.cat([maps, self.hidden_dropout(h)], dim=1)  # [B, 7K + M_h, G, G]
         x = self.stem(self.input_norm(x))  # [B, M_theta, G, G]
         if c.error_maps:
@@ -320,12 +343,15 @@ class RecurrentConvController(nn.Module):
                 lift = reach_lift(positions, goals, c.emitter_reach_lift, c.emitter_reach_lift_ramp)  # [B]
                 gate = gate + (1.0 - gate) * lift[:, None, None]
             outputs = outputs * gate
+        if c.output_smoothing > 0:
+            outputs = c.output_smoothing * last_outputs[:, 0] + (1.0 - c.output_smoothing) * outputs
+            last_outputs = outputs.unsqueeze(1)
         # Scaled residual update towards a bounded target: |h| stays <= 1 however long the episode runs.
         h = h + c.residual_scale * (torch.tanh(self.hidden_head(x)) - h)  # [B, M_h, G, G]
         if c.output_traces:
             rates = self.trace_rates.to(traces.dtype)[:, None, None]  # [traces, 1, 1]
             traces = traces + rates * (outputs.unsqueeze(1) - traces)  # [B, traces, G, G]
-        return outputs, torch.cat([h, traces, averages, last], dim=1)
+        return outputs, torch.cat([h, traces, averages, last, lines, last_outputs], dim=1)
 
     def shifted_traces(self, h: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
         """h as forward returned it ([B, state_channels, G, G]), its output traces moved as if the emitters had
@@ -334,15 +360,17 @@ class RecurrentConvController(nn.Module):
         c = self.config
         if not c.output_traces:
             return h
-        h, traces, averages, last = self._state_parts(h)
+        h, traces, *rest = self._state_parts(h)
         rates = self.trace_rates.to(traces.dtype)[:, None, None]  # [traces, 1, 1]
-        return torch.cat([h, traces + rates * shift.unsqueeze(1), averages, last], dim=1)
+        return torch.cat([h, traces + rates * shift.unsqueeze(1), *rest], dim=1)
 
     def _state_parts(self, h: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """The passed-on state [B, state_channels, G, G] -> hidden state, output traces, error averages, last
-        velocities."""
+        velocities, pursued lines, last outputs."""
         c = self.config
-        return h.split([c.hidden_channels, len(c.output_traces), c.average_channels, c.change_channels], dim=1)
+        smoothed = 1 if c.output_smoothing > 0 else 0
+        parts = [c.hidden_channels, len(c.output_traces), c.average_channels, c.change_channels]
+        return h.split([*parts, c.line_channels, smoothed], dim=1)
 
     def _velocity_changes(self, last: torch.Tensor, velocities: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(changes [B, 3K], next [B, 3K + 1, G, G]): each sphere's velocity minus the last one held in `last`

@@ -27,6 +27,7 @@ import sim  # noqa: E402
 from models import metrics, summary  # noqa: E402
 from models.flow_oracle import flow_inputs  # noqa: E402
 from models.pretrained import load_pretrained, sim_mismatch  # noqa: E402
+from models.pursuit import with_pursuit  # noqa: E402
 from models.reach import with_emitter_reach  # noqa: E402
 from models.symmetry import SymmetrisedPolicy, task_symmetries  # noqa: E402
 from models.tasks import get_task, pushed, random_pushes, sample_episodes  # noqa: E402
@@ -183,6 +184,8 @@ def main(
     emitter_reach_ramp: float | None = None,
     emitter_reach_lift: float | None = None,
     emitter_reach_lift_ramp: float | None = None,
+    pursuit_lead: float | None = None,
+    output_smoothing: float | None = None,
     push_speed: float = 0.0,
     push_step: int = 300,
     calm_step: int | None = None,
@@ -217,6 +220,10 @@ def main(
         emitter_reach_lift: lift the gate (every emitter free) while a sphere is farther than this from its goal
             (models.features.reach_lift; 0: never); None: the policy's own setting.
         emitter_reach_lift_ramp: the lift's ramp width; None: the policy's own.
+        pursuit_lead: evaluate the policy following the straight line to its goal, the goal it sees this far
+            ahead of the sphere (models.pursuit; 0: the goal itself); None: the policy's own setting.
+        output_smoothing: the share of each emitter's last output in its next (models.pursuit; 0: none); None:
+            the policy's own setting.
         push_speed: > 0: before step `push_step` add to every sphere's velocity a push of this speed (units per
             time) in a seeded random direction (models.tasks.random_pushes): does the policy recover?
         push_step: the step of the push.
@@ -256,6 +263,7 @@ def main(
             f"'{task}' has {spec.eval.num_spheres}"
         )
     net = with_emitter_reach(net, emitter_reach, emitter_reach_ramp, emitter_reach_lift, emitter_reach_lift_ramp)
+    net = with_pursuit(net, pursuit_lead, output_smoothing)
     if symmetrise:
         if isinstance(net, SymmetrisedPolicy):
             raise ValueError(f"policy '{policy or spec.policy}' is averaged over its symmetries already")
@@ -325,6 +333,7 @@ def main(
         "pause": {"step": pause_step, "steps": pause_steps} if pause_step is not None else None,
         "emitter_reach": [net.config.emitter_reach, net.config.emitter_reach_ramp],
         "emitter_reach_lift": [net.config.emitter_reach_lift, net.config.emitter_reach_lift_ramp],
+        "pursuit": {"lead": net.config.pursuit_lead, "output_smoothing": net.config.output_smoothing},
         "wall_seconds": round(time.monotonic() - began, 1),
         "compiled": {"step": compile_step, "policy": compile_policy},
         "sim_mismatch": mismatch,

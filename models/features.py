@@ -25,6 +25,7 @@ import torch
 
 MAPS_PER_SPHERE = 7
 ERROR_MAPS_PER_SPHERE = 5
+GOAL_MOVED = 1e-6  # a pursued goal (pursued_goals) that moves by more than this (domain units) starts a new line
 
 
 @dataclasses.dataclass(frozen=True)
@@ -116,6 +117,31 @@ def reach_lift(positions: torch.Tensor, goals: torch.Tensor, lift: float, ramp: 
     """
     farthest = (positions - goals).norm(dim=-1).amax(dim=-1)  # [B]
     return _ramp(farthest - lift, ramp)
+
+
+def pursued_goals(positions: torch.Tensor, starts: torch.Tensor, goals: torch.Tensor, lead: float) -> torch.Tensor:
+    """The goals a pursuing policy sees [B, K, 3]: on each line starts -> goals, `lead` units beyond the
+    sphere's projection on it, and the goal itself beyond its end or where the line has no length."""
+    line = goals - starts  # [B, K, 3]
+    length = line.norm(dim=-1, keepdim=True)  # [B, K, 1]
+    direction = line / length.clamp_min(GOAL_MOVED)
+    along = ((positions - starts) * direction).sum(dim=-1, keepdim=True)  # [B, K, 1]: the projection's position
+    ahead = starts + (along + lead).clamp(min=0.0).minimum(length) * direction
+    return torch.where(length > GOAL_MOVED, ahead, goals)
+
+
+def updated_lines(
+    line_state: torch.Tensor, positions: torch.Tensor, goals: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(starts [B, K, 3], the lines held [B, 6K + 1]) from the lines held before (each sphere's start (3K), its
+    goal (3K), then whether any is held yet): a new line from the sphere's present position for every sphere
+    whose goal is new or has moved, the others' starts as they were."""
+    k = positions.shape[1]
+    starts, held_goals = line_state[:, : 3 * k].view(-1, k, 3), line_state[:, 3 * k : 6 * k].view(-1, k, 3)
+    held = line_state[:, -1:, None] > 0.5  # [B, 1, 1]
+    new = ~held | ((goals - held_goals).abs() > GOAL_MOVED).any(dim=-1, keepdim=True)  # [B, K, 1]
+    starts = torch.where(new, positions, starts)
+    return starts, torch.cat([starts.flatten(1), goals.flatten(1), torch.ones_like(line_state[:, -1:])], dim=1)
 
 
 def _ramp(margin: torch.Tensor, width: float) -> torch.Tensor:

@@ -1,0 +1,67 @@
+"""Pure pursuit: a policy that follows the straight line to its goal (ControllerConfig.pursuit_lead).
+
+The shipped move's paths are curved on the way in and while closing in (models/EXPERIMENTS.md), though the
+simulator allows far straighter ones (`fluid-streams open-loop --objective excess`). With a pursuit lead the
+policy is not shown its goal but a point that runs ahead of the sphere along the line from where the sphere stood
+when that goal was set: the sphere's projection on the line plus `lead` units, the goal itself once that passes
+it. The policy, trained to go to any goal, then keeps to the line. The line's start and goal are carried in the
+hidden state, per sphere, so a goal moved in the playground starts a new line from where the sphere is.
+
+With output smoothing, each emitter's output is a share of its last one plus the rest of the network's (an
+exponential filter of about 1 / (1 - share) steps), which damps the step-to-step jitter of a held sphere's jets.
+
+Neither has weights: both are part of the controller's config, set without retraining.
+
+    fluid-streams pursuit --policy move --pursuit-lead 7 --output-smoothing 0.5 --export move_pursuit
+    fluid-streams eval --task move --pursuit-lead 7 --output-smoothing 0.5   # without saving
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import tyro
+
+from models import pretrained
+from models.controller import RecurrentConvController
+from models.ensemble import EnsemblePolicy
+from models.symmetry import SymmetrisedPolicy
+
+
+def with_pursuit(
+    policy: RecurrentConvController | SymmetrisedPolicy | EnsemblePolicy,
+    lead: float | None = None,
+    smoothing: float | None = None,
+) -> RecurrentConvController | SymmetrisedPolicy | EnsemblePolicy:
+    """The policy, same weights, following the line to its goal `lead` units ahead (ControllerConfig.pursuit_lead;
+    0: the goal itself) with its outputs smoothed at `smoothing` (.output_smoothing; 0: none); None keeps the
+    policy's own; an ensemble's every member. Changes `policy` in place."""
+    if isinstance(policy, EnsemblePolicy):
+        for member in policy.members:
+            with_pursuit(member, lead, smoothing)
+        policy.state_shapes = [tuple(m.initial_hidden(1).shape[:2]) for m in policy.members]
+        return policy
+    inner = policy.policy if isinstance(policy, SymmetrisedPolicy) else policy
+    changes = {k: v for k, v in dict(pursuit_lead=lead, output_smoothing=smoothing).items() if v is not None}
+    inner.config = dataclasses.replace(inner.config, **changes)  # validated by ControllerConfig
+    return policy
+
+
+def main(policy: str, export: str, pursuit_lead: float = 7.0, output_smoothing: float = 0.5) -> None:
+    """Save `policy` pursuing its goals as models/pretrained/<export>/ (the same weights).
+
+    Args:
+        policy: pretrained policy name or directory.
+        export: name of the new pretrained policy.
+        pursuit_lead: how far ahead of the sphere, along the line to its goal, the goal it sees runs (domain
+            units); 0: the goal itself.
+        output_smoothing: the share of each emitter's last output in its next, in [0, 1); 0: none.
+    """
+    net = with_pursuit(pretrained.load_controller(policy), pursuit_lead, output_smoothing)
+    info = {**getattr(net, "training_info", {}), "pursuit_from": policy}
+    pretrained.save_policy(net, pretrained.PRETRAINED_DIR / export, info)
+    print(f"saved models/pretrained/{export} (pursuit lead {pursuit_lead}, output smoothing {output_smoothing})")
+
+
+if __name__ == "__main__":
+    tyro.cli(main)
