@@ -25,7 +25,15 @@ OBSERVATION_GAINS = (
     "velocity_change_scale",
 )
 # Controller fields no weight depends on, which a fine-tune may change as well.
-WEIGHTLESS_FIELDS = ("dropout", "emitter_reach", "emitter_reach_ramp", "emitter_reach_lift", "emitter_reach_lift_ramp")
+WEIGHTLESS_FIELDS = (
+    "dropout",
+    "emitter_reach",
+    "emitter_reach_ramp",
+    "emitter_reach_lift",
+    "emitter_reach_lift_ramp",
+    "pursuit_lead",
+    "output_smoothing",
+)
 
 
 def with_changeable_fields(source: ControllerConfig, target: ControllerConfig) -> ControllerConfig:

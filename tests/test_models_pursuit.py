@@ -4,7 +4,7 @@ import pytest
 import torch
 
 import models
-from models import pretrained, pursuit
+from models import fine_tune, pretrained, pursuit
 from models.ensemble import EnsemblePolicy
 from models.features import pursued_goals, updated_lines
 from models.symmetry import SymmetrisedPolicy, task_symmetries
@@ -132,3 +132,11 @@ def test_an_ensemble_pursues_with_every_member(saved):
     single = pair.members[0]
     u_single, _ = single(positions[0], velocities[0], goals, single.initial_hidden(2))
     assert torch.allclose(u, u_single, atol=1e-6)
+
+
+def test_a_pursuing_fine_tune_starts_from_a_plain_policys_weights(saved):
+    policy, root = saved
+    config = dataclasses.replace(policy.config, pursuit_lead=6.0, output_smoothing=0.5)
+    tuned = models.RecurrentConvController(config)
+    fine_tune.start_from(tuned, "source", config)
+    assert all(torch.equal(v, policy.state_dict()[k]) for k, v in tuned.state_dict().items())
