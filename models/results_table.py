@@ -132,6 +132,11 @@ def table(results_dir: pathlib.Path = RESULTS_DIR, steps: int = 600, long_steps:
             lift = result.get("emitter_reach_lift")  # absent from metrics written before it existed
             if lift and lift[0] > 0:
                 iterations += f", on while a sphere is over {lift[0] + lift[1] / 2:g} units from its goal"
+        pursuit = result.get("pursuit") or {}  # absent from metrics written before it existed
+        if pursuit.get("lead", 0) > 0:
+            iterations = f"{iterations}; pursuing the line to its goal {pursuit['lead']:g} units ahead"
+        if pursuit.get("output_smoothing", 0) > 0:
+            iterations = f"{iterations}; outputs smoothed at {pursuit['output_smoothing']:g}"
         if result.get("symmetrised_over", 1) > 1:
             iterations = f"{iterations}; averaged over {result['symmetrised_over']} symmetries"
         cells = [describe(s) if s else "-" for s in (short, long)]

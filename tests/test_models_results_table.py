@@ -81,6 +81,18 @@ def test_a_gated_policy_says_where_its_emitters_are_off(tmp_path):
     assert lifted_text in results_table.table(tmp_path)
 
 
+def test_a_pursuing_policy_says_how_far_ahead_it_looks(tmp_path):
+    _write(tmp_path, "move", _summary(3.0), iterations=60, init_from="move_still1000d")
+    path = tmp_path / "move" / "metrics.json"
+    pursuing = {**json.loads(path.read_text()), "pursuit": {"lead": 6.0, "output_smoothing": 0.5}}
+    path.write_text(json.dumps(pursuing))
+    text = "(60 after move_still1000d; pursuing the line to its goal 6 units ahead; outputs smoothed at 0.5)"
+    assert text in results_table.table(tmp_path)
+    plain = {**pursuing, "pursuit": {"lead": 0.0, "output_smoothing": 0.0}}
+    path.write_text(json.dumps(plain))
+    assert "(60 after move_still1000d)" in results_table.table(tmp_path)
+
+
 def test_judged_shares_come_with_their_interval(tmp_path):
     _write(tmp_path, "keep", _summary(1.0, within_5_every_step=0.99, episodes=100))
     _write(tmp_path, "two_objects", _summary(30.0, excess=5.0, on_their_sides=0.84, episodes=100))
