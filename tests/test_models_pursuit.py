@@ -4,10 +4,10 @@ import pytest
 import torch
 
 import models
-from models import fine_tune, pretrained, pursuit
+from models import fine_tune, pursuit
 from models.ensemble import EnsemblePolicy
 from models.features import pursued_goals, updated_lines
-from models.symmetry import SymmetrisedPolicy, task_symmetries
+from models.symmetry import SymmetrisedPolicy
 
 
 def _lines(starts, goals):
@@ -98,17 +98,8 @@ def test_bad_settings_are_refused():
         models.ControllerConfig(output_smoothing=1.0)
 
 
-@pytest.fixture
-def saved(tmp_path, monkeypatch):
-    monkeypatch.setattr(pretrained, "PRETRAINED_DIR", tmp_path)
-    torch.manual_seed(0)
-    policy = models.RecurrentConvController(models.ControllerConfig(hidden_channels=8)).eval()
-    models.save_policy(SymmetrisedPolicy(policy, task_symmetries(1)), tmp_path / "source", {"task": "move"})
-    return policy, tmp_path
-
-
-def test_the_command_exports_a_pursuing_policy_that_runs_averaged(saved):
-    policy, root = saved
+def test_the_command_exports_a_pursuing_policy_that_runs_averaged(saved_source):
+    policy, root = saved_source
     pursuit.main("source", export="pursuing", pursuit_lead=7.0, output_smoothing=0.5)
     loaded = models.load_pretrained("pursuing")
     assert isinstance(loaded, SymmetrisedPolicy) and len(loaded.symmetries) == 8
@@ -122,8 +113,8 @@ def test_the_command_exports_a_pursuing_policy_that_runs_averaged(saved):
     assert pursuit.with_pursuit(loaded, lead=0.0, smoothing=0.0).config == policy.config  # off again
 
 
-def test_an_ensemble_pursues_with_every_member(saved):
-    policy, root = saved
+def test_an_ensemble_pursues_with_every_member(saved_source):
+    policy, root = saved_source
     pair = EnsemblePolicy([models.load_pretrained("source"), models.load_pretrained("source")])
     pursuit.with_pursuit(pair, lead=7.0)
     assert all(member.config.pursuit_lead == 7.0 for member in pair.members)
@@ -134,8 +125,8 @@ def test_an_ensemble_pursues_with_every_member(saved):
     assert torch.allclose(u, u_single, atol=1e-6)
 
 
-def test_a_pursuing_fine_tune_starts_from_a_plain_policys_weights(saved):
-    policy, root = saved
+def test_a_pursuing_fine_tune_starts_from_a_plain_policys_weights(saved_source):
+    policy, root = saved_source
     config = dataclasses.replace(policy.config, pursuit_lead=6.0, output_smoothing=0.5)
     tuned = models.RecurrentConvController(config)
     fine_tune.start_from(tuned, "source", config)

@@ -6,20 +6,11 @@ import torch
 
 import models
 from models import pretrained, reach
-from models.symmetry import SymmetrisedPolicy, task_symmetries
+from models.symmetry import SymmetrisedPolicy
 
 
-@pytest.fixture
-def saved(tmp_path, monkeypatch):
-    monkeypatch.setattr(pretrained, "PRETRAINED_DIR", tmp_path)
-    torch.manual_seed(0)
-    policy = models.RecurrentConvController(models.ControllerConfig(hidden_channels=8)).eval()
-    models.save_policy(SymmetrisedPolicy(policy, task_symmetries(1)), tmp_path / "source", {"task": "move"})
-    return policy, tmp_path
-
-
-def test_with_emitter_reach_keeps_the_weights_and_sets_only_the_gate(saved):
-    policy, root = saved
+def test_with_emitter_reach_keeps_the_weights_and_sets_only_the_gate(saved_source):
+    policy, root = saved_source
     gated = reach.with_emitter_reach(models.load_pretrained("source"), reach=20.0)
     assert gated.config == dataclasses.replace(policy.config, emitter_reach=20.0)
     assert gated.policy.config is gated.config  # the averaged copies share the one gated controller
@@ -31,8 +22,8 @@ def test_with_emitter_reach_keeps_the_weights_and_sets_only_the_gate(saved):
         reach.with_emitter_reach(gated, reach=-1.0)
 
 
-def test_the_command_exports_the_gated_policy(saved):
-    policy, root = saved
+def test_the_command_exports_the_gated_policy(saved_source):
+    policy, root = saved_source
     reach.main("source", emitter_reach=25.0, emitter_reach_ramp=50.0, export="gated")
     loaded = models.load_pretrained("gated")
     assert isinstance(loaded, SymmetrisedPolicy) and len(loaded.symmetries) == 8
