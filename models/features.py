@@ -25,7 +25,9 @@ import torch
 
 MAPS_PER_SPHERE = 7
 ERROR_MAPS_PER_SPHERE = 5
-GOAL_MOVED = 1e-6  # a pursued goal (pursued_goals) that moves by more than this (domain units) starts a new line
+# a goal that moves by more than this (domain units) starts a new pursued line (updated_lines); a shorter line is
+# none, its goal seen as it is (pursued_goals)
+GOAL_MOVED = 1e-6
 
 
 @dataclasses.dataclass(frozen=True)

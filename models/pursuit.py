@@ -1,19 +1,22 @@
 """Pure pursuit: a policy that follows the straight line to its goal (ControllerConfig.pursuit_lead).
 
-The shipped move's paths are curved on the way in and while closing in (models/EXPERIMENTS.md), though the
-simulator allows far straighter ones (`fluid-streams open-loop --objective excess`). With a pursuit lead the
-policy is not shown its goal but a point that runs ahead of the sphere along the line from where the sphere stood
-when that goal was set: the sphere's projection on the line plus `lead` units, the goal itself once that passes
+The move as trained (move_still1000d_errmaps) takes paths curved on the way in and while closing in
+(models/EXPERIMENTS.md), though the simulator allows far straighter ones (`fluid-streams open-loop --objective
+excess`). With a pursuit lead the policy is not shown its goal but a point that runs ahead of the sphere along
+the line from where the sphere stood when that goal was set: the sphere's projection on the line plus `lead` units, the goal itself once that passes
 it. The policy, trained to go to any goal, then keeps to the line. The line's start and goal are carried in the
 hidden state, per sphere, so a goal moved in the playground starts a new line from where the sphere is.
 
 With output smoothing, each emitter's output is a share of its last one plus the rest of the network's (an
 exponential filter of about 1 / (1 - share) steps), which damps the step-to-step jitter of a held sphere's jets.
 
-Neither has weights: both are part of the controller's config, set without retraining.
+Neither has weights: both are part of the controller's config, set without retraining. The shipped move is
+move_still1000d_errmaps so set (its path excess 15.7% -> 9.2%, with wind 24.5% -> 11.0%):
 
-    fluid-streams pursuit --policy move --pursuit-lead 7 --output-smoothing 0.5 --export move_pursuit
-    fluid-streams eval --task move --pursuit-lead 7 --output-smoothing 0.5   # without saving
+    fluid-streams pursuit --policy move_still1000d_errmaps --pursuit-lead 6 --output-smoothing 0.5 \
+        --export move_pursuit6
+    fluid-streams eval --task move --policy move_still1000d_errmaps --pursuit-lead 5 --output-smoothing 0.5 \
+        --long-steps 0   # another lead, without saving
 """
 
 from __future__ import annotations
@@ -47,7 +50,7 @@ def with_pursuit(
     return policy
 
 
-def main(policy: str, export: str, pursuit_lead: float = 7.0, output_smoothing: float = 0.5) -> None:
+def main(policy: str, export: str, pursuit_lead: float = 6.0, output_smoothing: float = 0.5) -> None:
     """Save `policy` pursuing its goals as models/pretrained/<export>/ (the same weights).
 
     Args:
