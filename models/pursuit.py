@@ -3,9 +3,10 @@
 The move as trained (move_still1000d_errmaps) takes paths curved on the way in and while closing in
 (models/EXPERIMENTS.md), though the simulator allows far straighter ones (`fluid-streams open-loop --objective
 excess`). With a pursuit lead the policy is not shown its goal but a point that runs ahead of the sphere along
-the line from where the sphere stood when that goal was set: the sphere's projection on the line plus `lead` units, the goal itself once that passes
-it. The policy, trained to go to any goal, then keeps to the line. The line's start and goal are carried in the
-hidden state, per sphere, so a goal moved in the playground starts a new line from where the sphere is.
+the line from where the sphere stood when that goal was set: the sphere's projection on the line plus `lead`
+units, the goal itself once that passes it. The policy, trained to go to any goal, then keeps to the line. The
+line's start and goal are carried in the hidden state, per sphere, so a goal moved in the playground starts a
+new line from where the sphere is.
 
 With output smoothing, each emitter's output is a share of its last one plus the rest of the network's (an
 exponential filter of about 1 / (1 - share) steps), which damps the step-to-step jitter of a held sphere's jets.
