@@ -53,8 +53,12 @@ class EnsemblePolicy(nn.Module):
                 )
         self.members = nn.ModuleList(members)
         self.shared_traces = shared_traces
-        # Each member's hidden state per episode: rows (1, or the symmetry count of a SymmetrisedPolicy) x channels.
-        self.state_shapes = [tuple(member.initial_hidden(1).shape[:2]) for member in members]
+
+    @property
+    def state_shapes(self) -> list[tuple[int, int]]:
+        """Each member's hidden state per episode: rows (1, or the symmetry count of a SymmetrisedPolicy) x
+        channels, as its config says now (models.pursuit may change a member's channels in place)."""
+        return [(len(getattr(m, "symmetries", ())) or 1, m.config.state_channels) for m in self.members]
 
     @property
     def config(self):
@@ -97,16 +101,17 @@ class EnsemblePolicy(nn.Module):
 
     def _split(self, h: torch.Tensor) -> list[torch.Tensor]:
         """The inverse of _joined."""
-        if h.dim() != 4 or h.shape[1] != sum(rows * channels for rows, channels in self.state_shapes):
+        shapes = self.state_shapes
+        if h.dim() != 4 or h.shape[1] != sum(rows * channels for rows, channels in shapes):
             raise ValueError(
-                f"hidden state must be [B, {sum(r * c for r, c in self.state_shapes)}, G, G] "
+                f"hidden state must be [B, {sum(r * c for r, c in shapes)}, G, G] "
                 f"(policy.initial_hidden(batch_size)), got {list(h.shape)}"
             )
-        parts = h.split([rows * channels for rows, channels in self.state_shapes], dim=1)
+        parts = h.split([rows * channels for rows, channels in shapes], dim=1)
         batch, g = h.shape[0], h.shape[-1]
         return [
             part.reshape(batch, rows, channels, g, g).transpose(0, 1).reshape(rows * batch, channels, g, g)
-            for part, (rows, channels) in zip(parts, self.state_shapes)
+            for part, (rows, channels) in zip(parts, shapes)
         ]
 
 

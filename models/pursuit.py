@@ -43,7 +43,6 @@ def with_pursuit(
     if isinstance(policy, EnsemblePolicy):
         for member in policy.members:
             with_pursuit(member, lead, smoothing)
-        policy.state_shapes = [tuple(m.initial_hidden(1).shape[:2]) for m in policy.members]
         return policy
     inner = policy.policy if isinstance(policy, SymmetrisedPolicy) else policy
     changes = {k: v for k, v in dict(pursuit_lead=lead, output_smoothing=smoothing).items() if v is not None}
