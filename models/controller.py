@@ -146,11 +146,16 @@ class ControllerConfig:
         return 6 * self.num_spheres + 1 if self.pursuit_lead > 0 else 0
 
     @property
+    def smoothing_channels(self) -> int:
+        """Hidden-state channels of the output smoothing: the last outputs, one map."""
+        return 1 if self.output_smoothing > 0 else 0
+
+    @property
     def state_channels(self) -> int:
         """Channels of the hidden state as the policy passes it on: M_h, one per output trace, the error averages,
         the last velocities, the pursued lines, the last outputs."""
         parts = (self.hidden_channels, len(self.output_traces), self.average_channels, self.change_channels)
-        return sum(parts) + self.line_channels + (1 if self.output_smoothing > 0 else 0)
+        return sum(parts) + self.line_channels + self.smoothing_channels
 
 
 class ConvBlock(nn.Module):
@@ -368,9 +373,8 @@ class RecurrentConvController(nn.Module):
         """The passed-on state [B, state_channels, G, G] -> hidden state, output traces, error averages, last
         velocities, pursued lines, last outputs."""
         c = self.config
-        smoothed = 1 if c.output_smoothing > 0 else 0
         parts = [c.hidden_channels, len(c.output_traces), c.average_channels, c.change_channels]
-        return h.split([*parts, c.line_channels, smoothed], dim=1)
+        return h.split([*parts, c.line_channels, c.smoothing_channels], dim=1)
 
     def _velocity_changes(self, last: torch.Tensor, velocities: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(changes [B, 3K], next [B, 3K + 1, G, G]): each sphere's velocity minus the last one held in `last`
