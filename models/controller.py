@@ -86,6 +86,11 @@ class ControllerConfig:
     # in [0, 1): the share of each emitter's last output in its next, an exponential filter (models.pursuit), the
     # last outputs carried in the hidden state; 0: none
     output_smoothing: float = 0.0
+    # > 0: the goal the policy sees is moved back by the sphere's velocity times this (time units) before anything
+    # else sees it, the pursuit included, so that the policy steers as if the sphere were where it is heading: a
+    # damping of its sway (models.pursuit). The goal so moved moves with every change of velocity, so a pursued
+    # line restarts at each step from where the sphere stands, its lead pointing at the moved goal; 0: none
+    goal_damping: float = 0.0
     scales: FeatureScales = dataclasses.field(default_factory=FeatureScales)  # observation geometry/scales
 
     def __post_init__(self) -> None:
@@ -108,6 +113,7 @@ class ControllerConfig:
             (all(tau >= 1.0 for tau in self.error_averages), "every error average's time constant must be >= 1 step"),
             (self.pursuit_lead >= 0.0, "pursuit_lead must be >= 0 (0: the goal itself)"),
             (0.0 <= self.output_smoothing < 1.0, "output_smoothing must be in [0, 1) (0: none)"),
+            (self.goal_damping >= 0.0, "goal_damping must be >= 0 (0: none)"),
             (
                 self.norm_groups >= 1 and self.feature_channels % self.norm_groups == 0,
                 "feature_channels must be a multiple of norm_groups",
@@ -311,6 +317,8 @@ class RecurrentConvController(nn.Module):
             )
         param = self.stem.weight
         h, traces, averages, last, lines, last_outputs = self._state_parts(h)
+        if c.goal_damping > 0:
+            goals = goals.to(param.device, param.dtype) - c.goal_damping * velocities.to(param.device, param.dtype)
         if c.pursuit_lead > 0:
             positions, goals = positions.to(param.device, param.dtype), goals.to(param.device, param.dtype)
             starts, held = updated_lines(lines[..., 0, 0], positions, goals)  # [B, K, 3], [B, 6K + 1]

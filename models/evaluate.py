@@ -186,6 +186,7 @@ def main(
     emitter_reach_lift_ramp: float | None = None,
     pursuit_lead: float | None = None,
     output_smoothing: float | None = None,
+    goal_damping: float | None = None,
     push_speed: float = 0.0,
     push_step: int = 300,
     calm_step: int | None = None,
@@ -224,6 +225,8 @@ def main(
             ahead of the sphere (models.pursuit; 0: the goal itself); None: the policy's own setting.
         output_smoothing: the share of each emitter's last output in its next (models.pursuit; 0: none); None:
             the policy's own setting.
+        goal_damping: evaluate the policy shown its goal moved back by the sphere's velocity times this (time
+            units; models.pursuit; 0: none); None: the policy's own setting.
         push_speed: > 0: before step `push_step` add to every sphere's velocity a push of this speed (units per
             time) in a seeded random direction (models.tasks.random_pushes): does the policy recover?
         push_step: the step of the push.
@@ -263,7 +266,7 @@ def main(
             f"'{task}' has {spec.eval.num_spheres}"
         )
     net = with_emitter_reach(net, emitter_reach, emitter_reach_ramp, emitter_reach_lift, emitter_reach_lift_ramp)
-    net = with_pursuit(net, pursuit_lead, output_smoothing)
+    net = with_pursuit(net, pursuit_lead, output_smoothing, goal_damping)
     if symmetrise:
         if isinstance(net, SymmetrisedPolicy):
             raise ValueError(f"policy '{policy or spec.policy}' is averaged over its symmetries already")
@@ -333,7 +336,11 @@ def main(
         "pause": {"step": pause_step, "steps": pause_steps} if pause_step is not None else None,
         "emitter_reach": [net.config.emitter_reach, net.config.emitter_reach_ramp],
         "emitter_reach_lift": [net.config.emitter_reach_lift, net.config.emitter_reach_lift_ramp],
-        "pursuit": {"lead": net.config.pursuit_lead, "output_smoothing": net.config.output_smoothing},
+        "pursuit": {
+            "lead": net.config.pursuit_lead,
+            "output_smoothing": net.config.output_smoothing,
+            "goal_damping": net.config.goal_damping,
+        },
         "wall_seconds": round(time.monotonic() - began, 1),
         "compiled": {"step": compile_step, "policy": compile_policy},
         "sim_mismatch": mismatch,

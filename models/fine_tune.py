@@ -33,6 +33,7 @@ WEIGHTLESS_FIELDS = (
     "emitter_reach_lift_ramp",
     "pursuit_lead",
     "output_smoothing",
+    "goal_damping",
 )
 
 

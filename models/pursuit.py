@@ -36,21 +36,26 @@ def with_pursuit(
     policy: RecurrentConvController | SymmetrisedPolicy | EnsemblePolicy,
     lead: float | None = None,
     smoothing: float | None = None,
+    damping: float | None = None,
 ) -> RecurrentConvController | SymmetrisedPolicy | EnsemblePolicy:
     """The policy, same weights, following the line to its goal `lead` units ahead (ControllerConfig.pursuit_lead;
-    0: the goal itself) with its outputs smoothed at `smoothing` (.output_smoothing; 0: none); None keeps the
-    policy's own; an ensemble's every member. Changes `policy` in place."""
+    0: the goal itself) with its outputs smoothed at `smoothing` (.output_smoothing; 0: none) and its goal moved
+    back by `damping` time units of the sphere's velocity (.goal_damping; 0: none); None keeps the policy's own;
+    an ensemble's every member. Changes `policy` in place."""
     if isinstance(policy, EnsemblePolicy):
         for member in policy.members:
-            with_pursuit(member, lead, smoothing)
+            with_pursuit(member, lead, smoothing, damping)
         return policy
     inner = policy.policy if isinstance(policy, SymmetrisedPolicy) else policy
-    changes = {k: v for k, v in dict(pursuit_lead=lead, output_smoothing=smoothing).items() if v is not None}
+    settings = dict(pursuit_lead=lead, output_smoothing=smoothing, goal_damping=damping)
+    changes = {k: v for k, v in settings.items() if v is not None}
     inner.config = dataclasses.replace(inner.config, **changes)  # validated by ControllerConfig
     return policy
 
 
-def main(policy: str, export: str, pursuit_lead: float = 6.0, output_smoothing: float = 0.5) -> None:
+def main(
+    policy: str, export: str, pursuit_lead: float = 6.0, output_smoothing: float = 0.5, goal_damping: float = 0.0
+) -> None:
     """Save `policy` pursuing its goals as models/pretrained/<export>/ (the same weights).
 
     Args:
@@ -59,11 +64,14 @@ def main(policy: str, export: str, pursuit_lead: float = 6.0, output_smoothing: 
         pursuit_lead: how far ahead of the sphere, along the line to its goal, the goal it sees runs (domain
             units); 0: the goal itself.
         output_smoothing: the share of each emitter's last output in its next, in [0, 1); 0: none.
+        goal_damping: the goal the policy sees is moved back by the sphere's velocity times this (time units),
+            so that it steers from where the sphere is heading; 0: none.
     """
-    net = with_pursuit(pretrained.load_controller(policy), pursuit_lead, output_smoothing)
+    net = with_pursuit(pretrained.load_controller(policy), pursuit_lead, output_smoothing, goal_damping)
     info = {**getattr(net, "training_info", {}), "pursuit_from": policy}
     pretrained.save_policy(net, pretrained.PRETRAINED_DIR / export, info)
-    print(f"saved models/pretrained/{export} (pursuit lead {pursuit_lead}, output smoothing {output_smoothing})")
+    settings = f"pursuit lead {pursuit_lead}, output smoothing {output_smoothing}, goal damping {goal_damping}"
+    print(f"saved models/pretrained/{export} ({settings})")
 
 
 if __name__ == "__main__":

@@ -137,6 +137,8 @@ def table(results_dir: pathlib.Path = RESULTS_DIR, steps: int = 600, long_steps:
             iterations = f"{iterations}; pursuing the line to its goal {pursuit['lead']:g} units ahead"
         if pursuit.get("output_smoothing", 0) > 0:
             iterations = f"{iterations}; outputs smoothed at {pursuit['output_smoothing']:g}"
+        if pursuit.get("goal_damping", 0) > 0:
+            iterations = f"{iterations}; goal moved back by {pursuit['goal_damping']:g} time units of velocity"
         if result.get("symmetrised_over", 1) > 1:
             iterations = f"{iterations}; averaged over {result['symmetrised_over']} symmetries"
         cells = [describe(s) if s else "-" for s in (short, long)]

@@ -91,26 +91,50 @@ def test_smoothed_outputs_are_an_exponential_filter_of_the_plain_ones():
         assert 0.0 <= u.min() and u.max() <= 1.0
 
 
+def test_a_damped_controller_is_the_plain_one_shown_its_goal_moved_back_by_the_velocity():
+    torch.manual_seed(0)
+    plain = models.RecurrentConvController(models.ControllerConfig(hidden_channels=8, error_maps=True)).eval()
+    damped = models.RecurrentConvController(dataclasses.replace(plain.config, goal_damping=30.0)).eval()
+    carrot = models.RecurrentConvController(dataclasses.replace(damped.config, pursuit_lead=6.0)).eval()
+    for net in (damped, carrot):
+        net.load_state_dict(plain.state_dict())
+    positions, velocities, goals = _episode()
+    h_plain, h_carrot_plain, h, h_carrot = (net.initial_hidden(2) for net in (plain, plain, damped, carrot))
+    for x, v in zip(positions, velocities):
+        moved = goals - 30.0 * v
+        u_plain, h_plain = plain(x, v, moved, h_plain)
+        u, h = damped(x, v, goals, h)
+        assert torch.allclose(u, u_plain, atol=1e-6)
+        # the moved goal moves with each change of velocity: the pursued line restarts where the sphere stands
+        ahead = x + (moved - x) * (6.0 / (moved - x).norm(dim=-1, keepdim=True)).clamp(max=1.0)
+        u_carrot_plain, h_carrot_plain = plain(x, v, ahead, h_carrot_plain)
+        u_carrot, h_carrot = carrot(x, v, goals, h_carrot)
+        assert torch.allclose(u_carrot, u_carrot_plain, atol=1e-6)
+
+
 def test_bad_settings_are_refused():
     with pytest.raises(ValueError, match="pursuit_lead must be >= 0"):
         models.ControllerConfig(pursuit_lead=-1.0)
     with pytest.raises(ValueError, match=r"output_smoothing must be in \[0, 1\)"):
         models.ControllerConfig(output_smoothing=1.0)
+    with pytest.raises(ValueError, match="goal_damping must be >= 0"):
+        models.ControllerConfig(goal_damping=-1.0)
 
 
 def test_the_command_exports_a_pursuing_policy_that_runs_averaged(saved_source):
     policy, root = saved_source
-    pursuit.main("source", export="pursuing", pursuit_lead=7.0, output_smoothing=0.5)
+    pursuit.main("source", export="pursuing", pursuit_lead=7.0, output_smoothing=0.5, goal_damping=20.0)
     loaded = models.load_pretrained("pursuing")
     assert isinstance(loaded, SymmetrisedPolicy) and len(loaded.symmetries) == 8
-    assert loaded.config == dataclasses.replace(policy.config, pursuit_lead=7.0, output_smoothing=0.5)
+    settings = dict(pursuit_lead=7.0, output_smoothing=0.5, goal_damping=20.0)
+    assert loaded.config == dataclasses.replace(policy.config, **settings)
     assert all(torch.equal(v, policy.state_dict()[k]) for k, v in loaded.policy.state_dict().items())
     positions, velocities, goals = _episode()
     h = loaded.initial_hidden(2)
     for x, v in zip(positions, velocities):
         u, h = loaded(x, v, goals, h)
     assert u.shape == (2, 8, 8) and torch.isfinite(h).all()
-    assert pursuit.with_pursuit(loaded, lead=0.0, smoothing=0.0).config == policy.config  # off again
+    assert pursuit.with_pursuit(loaded, lead=0.0, smoothing=0.0, damping=0.0).config == policy.config  # off again
 
 
 def test_an_ensemble_pursues_with_every_member(saved_source):
