@@ -37,6 +37,7 @@ from models.features import (
     ERROR_MAPS_PER_SPHERE,
     MAPS_PER_SPHERE,
     FeatureScales,
+    integrated_offsets,
     observation_maps,
     pursued_goals,
     reach_gate,
@@ -91,6 +92,13 @@ class ControllerConfig:
     # damping of its sway (models.pursuit). The goal so moved moves with every change of velocity, so a pursued
     # line restarts at each step from where the sphere stands, its lead pointing at the moved goal; 0: none
     goal_damping: float = 0.0
+    # > 0: the goal the policy sees is moved as well by an integral of the sphere's error to its goal, this share
+    # of the error added at each step while the sphere is within goal_integral_radius of its goal, so that a
+    # lasting offset (the policy's own, or an unseen wind's) is steered out (features.integrated_offsets;
+    # models.pursuit); the integral carried in the hidden state, reset when the goal moves; 0: none
+    goal_integral: float = 0.0
+    goal_integral_radius: float = 8.0  # the integral grows only while the sphere is this near its goal (units)
+    goal_integral_limit: float = 10.0  # the integral's length is kept below this (domain units)
     scales: FeatureScales = dataclasses.field(default_factory=FeatureScales)  # observation geometry/scales
 
     def __post_init__(self) -> None:
@@ -114,6 +122,9 @@ class ControllerConfig:
             (self.pursuit_lead >= 0.0, "pursuit_lead must be >= 0 (0: the goal itself)"),
             (0.0 <= self.output_smoothing < 1.0, "output_smoothing must be in [0, 1) (0: none)"),
             (self.goal_damping >= 0.0, "goal_damping must be >= 0 (0: none)"),
+            (0.0 <= self.goal_integral < 1.0, "goal_integral must be in [0, 1) (0: none)"),
+            (self.goal_integral_radius > 0.0, "goal_integral_radius must be > 0"),
+            (self.goal_integral_limit > 0.0, "goal_integral_limit must be > 0"),
             (
                 self.norm_groups >= 1 and self.feature_channels % self.norm_groups == 0,
                 "feature_channels must be a multiple of norm_groups",
@@ -152,6 +163,11 @@ class ControllerConfig:
         return 6 * self.num_spheres + 1 if self.pursuit_lead > 0 else 0
 
     @property
+    def integral_channels(self) -> int:
+        """Hidden-state channels of the goal integral: each sphere's integral (x, y, z), then the goal it is of."""
+        return 6 * self.num_spheres if self.goal_integral > 0 else 0
+
+    @property
     def smoothing_channels(self) -> int:
         """Hidden-state channels of the output smoothing: the last outputs, one map."""
         return 1 if self.output_smoothing > 0 else 0
@@ -159,9 +175,9 @@ class ControllerConfig:
     @property
     def state_channels(self) -> int:
         """Channels of the hidden state as the policy passes it on: M_h, one per output trace, the error averages,
-        the last velocities, the pursued lines, the last outputs."""
+        the last velocities, the pursued lines, the goal integrals, the last outputs."""
         parts = (self.hidden_channels, len(self.output_traces), self.average_channels, self.change_channels)
-        return sum(parts) + self.line_channels + self.smoothing_channels
+        return sum(parts) + self.line_channels + self.integral_channels + self.smoothing_channels
 
 
 class ConvBlock(nn.Module):
@@ -267,8 +283,8 @@ class RecurrentConvController(nn.Module):
 
     def initial_hidden(self, batch_size: int, device=None, dtype=None) -> torch.Tensor:
         """h_0: [batch_size, state_channels, G, G], every element 1/sqrt(M_h), the traces' 0 (nothing emitted),
-        the error averages' 0 (no error seen), the last velocities' and the lines' 0 (none seen yet), the last
-        outputs' 0 (every emitter off)."""
+        the error averages' 0 (no error seen), the last velocities' and the lines' 0 (none seen yet), the goal
+        integrals' 0, the last outputs' 0 (every emitter off)."""
         param = self.stem.weight
         c = self.config
         g = c.scales.grid
@@ -316,7 +332,14 @@ class RecurrentConvController(nn.Module):
                 "the flow maps at every step (models.flow_oracle.flow_inputs)"
             )
         param = self.stem.weight
-        h, traces, averages, last, lines, last_outputs = self._state_parts(h)
+        h, traces, averages, last, lines, integrals, last_outputs = self._state_parts(h)
+        if c.goal_integral > 0:
+            positions, goals = positions.to(param.device, param.dtype), goals.to(param.device, param.dtype)
+            offsets, held = integrated_offsets(
+                integrals[..., 0, 0], positions, goals, c.goal_integral, c.goal_integral_radius, c.goal_integral_limit
+            )  # [B, K, 3], [B, 6K]
+            goals = goals + offsets
+            integrals = held[..., None, None].expand_as(integrals)
         if c.goal_damping > 0:
             goals = goals.to(param.device, param.dtype) - c.goal_damping * velocities.to(param.device, param.dtype)
         if c.pursuit_lead > 0:
@@ -364,7 +387,7 @@ class RecurrentConvController(nn.Module):
         if c.output_traces:
             rates = self.trace_rates.to(traces.dtype)[:, None, None]  # [traces, 1, 1]
             traces = traces + rates * (outputs.unsqueeze(1) - traces)  # [B, traces, G, G]
-        return outputs, torch.cat([h, traces, averages, last, lines, last_outputs], dim=1)
+        return outputs, torch.cat([h, traces, averages, last, lines, integrals, last_outputs], dim=1)
 
     def shifted_traces(self, h: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
         """h as forward returned it ([B, state_channels, G, G]), its output traces moved as if the emitters had
@@ -379,10 +402,10 @@ class RecurrentConvController(nn.Module):
 
     def _state_parts(self, h: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """The passed-on state [B, state_channels, G, G] -> hidden state, output traces, error averages, last
-        velocities, pursued lines, last outputs."""
+        velocities, pursued lines, goal integrals, last outputs."""
         c = self.config
         parts = [c.hidden_channels, len(c.output_traces), c.average_channels, c.change_channels]
-        return h.split([*parts, c.line_channels, c.smoothing_channels], dim=1)
+        return h.split([*parts, c.line_channels, c.integral_channels, c.smoothing_channels], dim=1)
 
     def _velocity_changes(self, last: torch.Tensor, velocities: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(changes [B, 3K], next [B, 3K + 1, G, G]): each sphere's velocity minus the last one held in `last`

@@ -27,6 +27,7 @@ import sim  # noqa: E402
 from models import metrics, summary  # noqa: E402
 from models.flow_oracle import flow_inputs  # noqa: E402
 from models.pretrained import load_pretrained, sim_mismatch  # noqa: E402
+from models.pursuit import SETTINGS as PURSUIT_SETTINGS  # noqa: E402
 from models.pursuit import with_pursuit  # noqa: E402
 from models.reach import with_emitter_reach  # noqa: E402
 from models.symmetry import SymmetrisedPolicy, task_symmetries  # noqa: E402
@@ -187,6 +188,9 @@ def main(
     pursuit_lead: float | None = None,
     output_smoothing: float | None = None,
     goal_damping: float | None = None,
+    goal_integral: float | None = None,
+    goal_integral_radius: float | None = None,
+    goal_integral_limit: float | None = None,
     push_speed: float = 0.0,
     push_step: int = 300,
     calm_step: int | None = None,
@@ -227,6 +231,10 @@ def main(
             the policy's own setting.
         goal_damping: evaluate the policy shown its goal moved back by the sphere's velocity times this (time
             units; models.pursuit; 0: none); None: the policy's own setting.
+        goal_integral: evaluate the policy shown its goal moved as well by this share of the sphere's error,
+            integrated while near the goal (models.pursuit; 0: none); None: the policy's own setting.
+        goal_integral_radius: the integral grows within this distance of the goal; None: the policy's own.
+        goal_integral_limit: the integral's longest length; None: the policy's own.
         push_speed: > 0: before step `push_step` add to every sphere's velocity a push of this speed (units per
             time) in a seeded random direction (models.tasks.random_pushes): does the policy recover?
         push_step: the step of the push.
@@ -266,7 +274,11 @@ def main(
             f"'{task}' has {spec.eval.num_spheres}"
         )
     net = with_emitter_reach(net, emitter_reach, emitter_reach_ramp, emitter_reach_lift, emitter_reach_lift_ramp)
-    net = with_pursuit(net, pursuit_lead, output_smoothing, goal_damping)
+    settings = dict(pursuit_lead=pursuit_lead, output_smoothing=output_smoothing, goal_damping=goal_damping)
+    settings |= dict(
+        goal_integral=goal_integral, goal_integral_radius=goal_integral_radius, goal_integral_limit=goal_integral_limit
+    )
+    net = with_pursuit(net, **settings)
     if symmetrise:
         if isinstance(net, SymmetrisedPolicy):
             raise ValueError(f"policy '{policy or spec.policy}' is averaged over its symmetries already")
@@ -336,11 +348,9 @@ def main(
         "pause": {"step": pause_step, "steps": pause_steps} if pause_step is not None else None,
         "emitter_reach": [net.config.emitter_reach, net.config.emitter_reach_ramp],
         "emitter_reach_lift": [net.config.emitter_reach_lift, net.config.emitter_reach_lift_ramp],
-        "pursuit": {
-            "lead": net.config.pursuit_lead,
-            "output_smoothing": net.config.output_smoothing,
-            "goal_damping": net.config.goal_damping,
-        },
+        # the lead under the key that metrics written before the other settings have
+        "pursuit": {"lead": net.config.pursuit_lead}
+        | {name: getattr(net.config, name) for name in PURSUIT_SETTINGS if name != "pursuit_lead"},
         "wall_seconds": round(time.monotonic() - began, 1),
         "compiled": {"step": compile_step, "policy": compile_policy},
         "sim_mismatch": mismatch,

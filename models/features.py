@@ -25,8 +25,8 @@ import torch
 
 MAPS_PER_SPHERE = 7
 ERROR_MAPS_PER_SPHERE = 5
-# a goal that moves by more than this (domain units) starts a new pursued line (updated_lines); a shorter line is
-# none, its goal seen as it is (pursued_goals)
+# a goal that moves by more than this (domain units) starts a new pursued line (updated_lines) and a new goal
+# integral (integrated_offsets); a shorter line is none, its goal seen as it is (pursued_goals)
 GOAL_MOVED = 1e-6
 
 
@@ -144,6 +144,28 @@ def updated_lines(
     new = ~held | ((goals - held_goals).abs() > GOAL_MOVED).any(dim=-1, keepdim=True)  # [B, K, 1]
     starts = torch.where(new, positions, starts)
     return starts, torch.cat([starts.flatten(1), goals.flatten(1), torch.ones_like(line_state[:, -1:])], dim=1)
+
+
+def integrated_offsets(
+    integral_state: torch.Tensor,
+    positions: torch.Tensor,
+    goals: torch.Tensor,
+    gain: float,
+    radius: float,
+    limit: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(offsets [B, K, 3], the integrals held [B, 6K]) from those held before (each sphere's integral (3K), then
+    the goal it is of (3K)): the integral of each sphere's error to its goal, `gain` times the error added while
+    the sphere is within `radius` of it, its length kept at most `limit`, and begun again at 0 for a goal that
+    has moved."""
+    k = positions.shape[1]
+    held, held_goals = integral_state[:, : 3 * k].view(-1, k, 3), integral_state[:, 3 * k :].view(-1, k, 3)
+    moved = ((goals - held_goals).abs() > GOAL_MOVED).any(dim=-1, keepdim=True)  # [B, K, 1]
+    errors = goals - positions  # [B, K, 3]
+    near = errors.norm(dim=-1, keepdim=True) < radius
+    offsets = torch.where(moved, torch.zeros_like(held), held) + torch.where(near, gain * errors, 0.0)
+    offsets = offsets * (limit / offsets.norm(dim=-1, keepdim=True).clamp_min(limit))
+    return offsets, torch.cat([offsets.flatten(1), goals.flatten(1)], dim=1)
 
 
 def _ramp(margin: torch.Tensor, width: float) -> torch.Tensor:

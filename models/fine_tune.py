@@ -34,6 +34,9 @@ WEIGHTLESS_FIELDS = (
     "pursuit_lead",
     "output_smoothing",
     "goal_damping",
+    "goal_integral",
+    "goal_integral_radius",
+    "goal_integral_limit",
 )
 
 

@@ -31,30 +31,44 @@ from models.controller import RecurrentConvController
 from models.ensemble import EnsemblePolicy
 from models.symmetry import SymmetrisedPolicy
 
+# The controller's fields that steer it along the way to its goal, none with weights (ControllerConfig).
+SETTINGS = (
+    "pursuit_lead",
+    "output_smoothing",
+    "goal_damping",
+    "goal_integral",
+    "goal_integral_radius",
+    "goal_integral_limit",
+)
+
 
 def with_pursuit(
-    policy: RecurrentConvController | SymmetrisedPolicy | EnsemblePolicy,
-    lead: float | None = None,
-    smoothing: float | None = None,
-    damping: float | None = None,
+    policy: RecurrentConvController | SymmetrisedPolicy | EnsemblePolicy, **settings: float | None
 ) -> RecurrentConvController | SymmetrisedPolicy | EnsemblePolicy:
-    """The policy, same weights, following the line to its goal `lead` units ahead (ControllerConfig.pursuit_lead;
-    0: the goal itself) with its outputs smoothed at `smoothing` (.output_smoothing; 0: none) and its goal moved
-    back by `damping` time units of the sphere's velocity (.goal_damping; 0: none); None keeps the policy's own;
-    an ensemble's every member. Changes `policy` in place."""
+    """The policy, same weights, with the SETTINGS given (ControllerConfig's fields of those names; None keeps
+    the policy's own), on an ensemble's every member. Changes `policy` in place."""
+    unknown = set(settings) - set(SETTINGS)
+    if unknown:
+        raise ValueError(f"with_pursuit: no such setting {sorted(unknown)}; the settings are {list(SETTINGS)}")
     if isinstance(policy, EnsemblePolicy):
         for member in policy.members:
-            with_pursuit(member, lead, smoothing, damping)
+            with_pursuit(member, **settings)
         return policy
     inner = policy.policy if isinstance(policy, SymmetrisedPolicy) else policy
-    settings = dict(pursuit_lead=lead, output_smoothing=smoothing, goal_damping=damping)
     changes = {k: v for k, v in settings.items() if v is not None}
     inner.config = dataclasses.replace(inner.config, **changes)  # validated by ControllerConfig
     return policy
 
 
 def main(
-    policy: str, export: str, pursuit_lead: float = 6.0, output_smoothing: float = 0.5, goal_damping: float = 0.0
+    policy: str,
+    export: str,
+    pursuit_lead: float = 6.0,
+    output_smoothing: float = 0.5,
+    goal_damping: float = 30.0,
+    goal_integral: float = 0.003,
+    goal_integral_radius: float = 8.0,
+    goal_integral_limit: float = 10.0,
 ) -> None:
     """Save `policy` pursuing its goals as models/pretrained/<export>/ (the same weights).
 
@@ -66,12 +80,16 @@ def main(
         output_smoothing: the share of each emitter's last output in its next, in [0, 1); 0: none.
         goal_damping: the goal the policy sees is moved back by the sphere's velocity times this (time units),
             so that it steers from where the sphere is heading; 0: none.
+        goal_integral: the share of the sphere's error to its goal added at each step to the integral that
+            moves the goal it sees, in [0, 1); 0: none.
+        goal_integral_radius: the integral grows only while the sphere is this near its goal (domain units).
+        goal_integral_limit: the integral's length is kept below this (domain units).
     """
-    net = with_pursuit(pretrained.load_controller(policy), pursuit_lead, output_smoothing, goal_damping)
+    settings = {name: value for name, value in locals().items() if name in SETTINGS}
+    net = with_pursuit(pretrained.load_controller(policy), **settings)
     info = {**getattr(net, "training_info", {}), "pursuit_from": policy}
     pretrained.save_policy(net, pretrained.PRETRAINED_DIR / export, info)
-    settings = f"pursuit lead {pursuit_lead}, output smoothing {output_smoothing}, goal damping {goal_damping}"
-    print(f"saved models/pretrained/{export} ({settings})")
+    print(f"saved models/pretrained/{export} (" + ", ".join(f"{k} {v:g}" for k, v in settings.items()) + ")")
 
 
 if __name__ == "__main__":

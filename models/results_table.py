@@ -139,6 +139,8 @@ def table(results_dir: pathlib.Path = RESULTS_DIR, steps: int = 600, long_steps:
             iterations = f"{iterations}; outputs smoothed at {pursuit['output_smoothing']:g}"
         if pursuit.get("goal_damping", 0) > 0:
             iterations = f"{iterations}; goal moved back by {pursuit['goal_damping']:g} time units of velocity"
+        if pursuit.get("goal_integral", 0) > 0:
+            iterations = f"{iterations}; goal moved by {pursuit['goal_integral']:g} x its integrated error"
         if result.get("symmetrised_over", 1) > 1:
             iterations = f"{iterations}; averaged over {result['symmetrised_over']} symmetries"
         cells = [describe(s) if s else "-" for s in (short, long)]

@@ -6,7 +6,7 @@ import torch
 import models
 from models import fine_tune, pursuit
 from models.ensemble import EnsemblePolicy
-from models.features import pursued_goals, updated_lines
+from models.features import integrated_offsets, pursued_goals, updated_lines
 from models.symmetry import SymmetrisedPolicy
 
 
@@ -44,6 +44,24 @@ def test_a_line_starts_where_the_sphere_is_and_again_only_when_its_goal_moves():
     starts, held = updated_lines(held, moved_on, dragged)
     assert torch.equal(starts[0, 0], positions[0, 0]) and torch.equal(starts[0, 1], moved_on[0, 1])
     assert torch.equal(held, _lines(starts, dragged))
+
+
+def test_the_goal_integral_grows_near_the_goal_only_stays_bounded_and_restarts_with_a_new_goal():
+    goals = torch.tensor([[[50.0, 50.0, 30.0], [20.0, 20.0, 20.0]]])  # [1, 2, 3]
+    positions = torch.tensor([[[49.0, 50.0, 28.0], [60.0, 20.0, 20.0]]])  # near its goal; 40 units away
+    state = torch.cat([torch.zeros(1, 6), goals.flatten(1)], dim=1)
+    for step in range(1, 4):
+        offsets, state = integrated_offsets(state, positions, goals, gain=0.1, radius=8.0, limit=10.0)
+        assert torch.allclose(offsets[0, 0], step * 0.1 * torch.tensor([1.0, 0.0, 2.0]))
+        assert torch.equal(offsets[0, 1], torch.zeros(3))  # far from its goal: no integral
+    for _ in range(200):
+        offsets, state = integrated_offsets(state, positions, goals, gain=0.1, radius=8.0, limit=10.0)
+    assert torch.allclose(offsets[0, 0].norm(), torch.tensor(10.0))
+    moved = goals.clone()
+    moved[0, 0, 0] += 5.0  # only sphere 0's goal is dragged: its integral restarts from the new error alone
+    offsets, state = integrated_offsets(state, positions, moved, gain=0.1, radius=8.0, limit=10.0)
+    assert torch.allclose(offsets[0, 0], 0.1 * (moved[0, 0] - positions[0, 0]))
+    assert torch.equal(state[:, 6:], moved.flatten(1))
 
 
 def _episode(steps=4, batch=2):
@@ -112,6 +130,25 @@ def test_a_damped_controller_is_the_plain_one_shown_its_goal_moved_back_by_the_v
         assert torch.allclose(u_carrot, u_carrot_plain, atol=1e-6)
 
 
+def test_an_integrating_controller_is_the_plain_one_shown_its_goal_moved_by_the_integral():
+    torch.manual_seed(0)
+    plain = models.RecurrentConvController(models.ControllerConfig(hidden_channels=8)).eval()
+    config = dataclasses.replace(plain.config, goal_integral=0.05, goal_integral_radius=30.0, goal_integral_limit=4.0)
+    integrating = models.RecurrentConvController(config).eval()
+    integrating.load_state_dict(plain.state_dict())
+    positions, velocities, goals = _episode(steps=6)
+    h_plain, h = plain.initial_hidden(2), integrating.initial_hidden(2)
+    assert h.shape[1] == h_plain.shape[1] + 6
+    integral = torch.zeros(2, 1, 3)
+    for x, v in zip(positions, velocities):
+        error = goals - x
+        integral = integral + torch.where(error.norm(dim=-1, keepdim=True) < 30.0, 0.05 * error, 0.0)
+        integral = integral * (4.0 / integral.norm(dim=-1, keepdim=True).clamp_min(4.0))
+        u_plain, h_plain = plain(x, v, goals + integral, h_plain)
+        u, h = integrating(x, v, goals, h)
+        assert torch.allclose(u, u_plain, atol=1e-5)
+
+
 def test_bad_settings_are_refused():
     with pytest.raises(ValueError, match="pursuit_lead must be >= 0"):
         models.ControllerConfig(pursuit_lead=-1.0)
@@ -119,14 +156,20 @@ def test_bad_settings_are_refused():
         models.ControllerConfig(output_smoothing=1.0)
     with pytest.raises(ValueError, match="goal_damping must be >= 0"):
         models.ControllerConfig(goal_damping=-1.0)
+    with pytest.raises(ValueError, match=r"goal_integral must be in \[0, 1\)"):
+        models.ControllerConfig(goal_integral=1.0)
+    with pytest.raises(ValueError, match="goal_integral_radius must be > 0"):
+        models.ControllerConfig(goal_integral_radius=0.0)
+    with pytest.raises(ValueError, match="no such setting"):
+        pursuit.with_pursuit(models.RecurrentConvController(models.ControllerConfig()), lead=6.0)
 
 
 def test_the_command_exports_a_pursuing_policy_that_runs_averaged(saved_source):
     policy, root = saved_source
-    pursuit.main("source", export="pursuing", pursuit_lead=7.0, output_smoothing=0.5, goal_damping=20.0)
+    settings = dict(pursuit_lead=7.0, output_smoothing=0.5, goal_damping=20.0, goal_integral=0.01)
+    pursuit.main("source", export="pursuing", **settings)
     loaded = models.load_pretrained("pursuing")
     assert isinstance(loaded, SymmetrisedPolicy) and len(loaded.symmetries) == 8
-    settings = dict(pursuit_lead=7.0, output_smoothing=0.5, goal_damping=20.0)
     assert loaded.config == dataclasses.replace(policy.config, **settings)
     assert all(torch.equal(v, policy.state_dict()[k]) for k, v in loaded.policy.state_dict().items())
     positions, velocities, goals = _episode()
@@ -134,13 +177,14 @@ def test_the_command_exports_a_pursuing_policy_that_runs_averaged(saved_source):
     for x, v in zip(positions, velocities):
         u, h = loaded(x, v, goals, h)
     assert u.shape == (2, 8, 8) and torch.isfinite(h).all()
-    assert pursuit.with_pursuit(loaded, lead=0.0, smoothing=0.0, damping=0.0).config == policy.config  # off again
+    off = dict(pursuit_lead=0.0, output_smoothing=0.0, goal_damping=0.0, goal_integral=0.0)
+    assert pursuit.with_pursuit(loaded, **off).config == policy.config
 
 
 def test_an_ensemble_pursues_with_every_member(saved_source):
     policy, root = saved_source
     pair = EnsemblePolicy([models.load_pretrained("source"), models.load_pretrained("source")])
-    pursuit.with_pursuit(pair, lead=7.0)
+    pursuit.with_pursuit(pair, pursuit_lead=7.0)
     assert all(member.config.pursuit_lead == 7.0 for member in pair.members)
     positions, velocities, goals = _episode()
     u, h = pair(positions[0], velocities[0], goals, pair.initial_hidden(2))

@@ -84,15 +84,15 @@ def test_a_gated_policy_says_where_its_emitters_are_off(tmp_path):
 def test_a_pursuing_policy_says_how_far_ahead_it_looks(tmp_path):
     _write(tmp_path, "move", _summary(3.0), iterations=60, init_from="move_still1000d")
     path = tmp_path / "move" / "metrics.json"
-    setting = {"lead": 6.0, "output_smoothing": 0.5, "goal_damping": 30.0}
+    setting = {"lead": 6.0, "output_smoothing": 0.5, "goal_damping": 30.0, "goal_integral": 0.003}
     pursuing = {**json.loads(path.read_text()), "pursuit": setting}
     path.write_text(json.dumps(pursuing))
     text = (
         "(60 after move_still1000d; pursuing the line to its goal 6 units ahead; outputs smoothed at 0.5; "
-        "goal moved back by 30 time units of velocity)"
+        "goal moved back by 30 time units of velocity; goal moved by 0.003 x its integrated error)"
     )
     assert text in results_table.table(tmp_path)
-    plain = {**pursuing, "pursuit": {"lead": 0.0, "output_smoothing": 0.0, "goal_damping": 0.0}}
+    plain = {**pursuing, "pursuit": dict.fromkeys(setting, 0.0)}
     path.write_text(json.dumps(plain))
     assert "(60 after move_still1000d)" in results_table.table(tmp_path)
 
