@@ -25,7 +25,7 @@ COMMANDS = {
     "bench-policy": ("models.bench", "benchmark the controller's cost at several sizes"),
     "symmetrise": ("models.symmetry", "save a policy averaged over its task's symmetries as a new pretrained one"),
     "reach": ("models.reach", "save a policy with its emitters gated off far from the spheres as a new one"),
-    "pursuit": ("models.pursuit", "save a policy that follows the straight line to its goal as a new one"),
+    "pursuit": ("models.pursuit", "save a policy steered to its goal (pursuit, damping, integral) as a new one"),
     "average": ("models.average", "save the weight average of fine-tunes of one policy as a new pretrained one"),
     "ensemble": ("models.ensemble", "save several policies with their outputs averaged as a new pretrained one"),
     "start-pool": ("models.start_pool", "save states of a policy's own unfinished episodes to train from"),

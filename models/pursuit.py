@@ -1,23 +1,28 @@
-"""Pure pursuit: a policy that follows the straight line to its goal (ControllerConfig.pursuit_lead).
+"""Steering without weights: the goal a policy sees moved so that it keeps to the line and holds still.
 
-The move as trained (move_still1000d_errmaps) takes paths curved on the way in and while closing in
-(models/EXPERIMENTS.md), though the simulator allows far straighter ones (`fluid-streams open-loop --objective
-excess`). With a pursuit lead the policy is not shown its goal but a point that runs ahead of the sphere along
-the line from where the sphere stood when that goal was set: the sphere's projection on the line plus `lead`
-units, the goal itself once that passes it. The policy, trained to go to any goal, then keeps to the line. The
-line's start and goal are carried in the hidden state, per sphere, so a goal moved in the playground starts a
-new line from where the sphere is.
+Four settings of the controller's config (SETTINGS), none with weights, so set without retraining:
 
-With output smoothing, each emitter's output is a share of its last one plus the rest of the network's (an
-exponential filter of about 1 / (1 - share) steps), which damps the step-to-step jitter of a held sphere's jets.
+- Pursuit (ControllerConfig.pursuit_lead): the policy is shown, instead of its goal, a point `lead` units ahead of
+  the sphere's projection on the straight line from where it stood when that goal was set, the goal itself once
+  that passes it. A policy trained to go to any goal then keeps to the line. The line is carried in the hidden
+  state, so a goal moved in the playground starts a new one from where the sphere is.
+- Output smoothing (.output_smoothing): each emitter's output is a share of its last one plus the rest of the
+  network's, which damps the step-to-step jitter of a held sphere's jets.
+- Goal damping (.goal_damping): the goal is moved back by the sphere's velocity times a time, so that the policy
+  steers as if the sphere were where it is heading. The policy as trained sways about its goal with a period of
+  100 steps or more and drifts across its line in a wind; this damps both. The goal so moved changes with the
+  velocity, so the pursued line restarts at every step: the pursuit becomes a point `lead` units towards it.
+- Goal integral (.goal_integral): the goal is moved as well by the integral of the sphere's error, grown while the
+  sphere is near its goal, which steers out the lasting offset that the damping would leave (the policy's own,
+  or an unseen wind's). It starts again from 0 when the goal moves.
 
-Neither has weights: both are part of the controller's config, set without retraining. The shipped move is
-move_still1000d_errmaps so set (its path excess 15.7% -> 9.2%, with wind 24.5% -> 11.0%):
+The shipped move is move_still1000d_errmaps so set (path excess 15.7% -> 3.9%, with wind 24.5% -> 7.2%, on the
+evaluation's episodes; models/EXPERIMENTS.md, "Steering the goal"):
 
-    fluid-streams pursuit --policy move_still1000d_errmaps --pursuit-lead 6 --output-smoothing 0.5 \
-        --export move_pursuit6
-    fluid-streams eval --task move --policy move_still1000d_errmaps --pursuit-lead 5 --output-smoothing 0.5 \
-        --long-steps 0   # another lead, without saving
+    fluid-streams pursuit --policy move_still1000d_errmaps --pursuit-lead 8 --output-smoothing 0.5 \
+        --goal-damping 45 --goal-integral 0.003 --export move_pid
+    fluid-streams eval --task move --policy move_still1000d_errmaps --pursuit-lead 6 --goal-damping 30 \
+        --long-steps 0   # other settings, without saving
 """
 
 from __future__ import annotations
@@ -65,8 +70,8 @@ def main(
     export: str,
     pursuit_lead: float = 6.0,
     output_smoothing: float = 0.5,
-    goal_damping: float = 30.0,
-    goal_integral: float = 0.003,
+    goal_damping: float = 0.0,
+    goal_integral: float = 0.0,
     goal_integral_radius: float = 8.0,
     goal_integral_limit: float = 10.0,
 ) -> None:
