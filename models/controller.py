@@ -332,24 +332,21 @@ class RecurrentConvController(nn.Module):
                 "the flow maps at every step (models.flow_oracle.flow_inputs)"
             )
         param = self.stem.weight
+        positions, velocities, goals = (t.to(param.device, param.dtype) for t in (positions, velocities, goals))
         h, traces, averages, last, lines, integrals, last_outputs = self._state_parts(h)
         if c.goal_integral > 0:
-            positions, goals = positions.to(param.device, param.dtype), goals.to(param.device, param.dtype)
             offsets, held = integrated_offsets(
                 integrals[..., 0, 0], positions, goals, c.goal_integral, c.goal_integral_radius, c.goal_integral_limit
             )  # [B, K, 3], [B, 6K]
             goals = goals + offsets
             integrals = held[..., None, None].expand_as(integrals)
         if c.goal_damping > 0:
-            goals = goals.to(param.device, param.dtype) - c.goal_damping * velocities.to(param.device, param.dtype)
+            goals = goals - c.goal_damping * velocities
         if c.pursuit_lead > 0:
-            positions, goals = positions.to(param.device, param.dtype), goals.to(param.device, param.dtype)
             starts, held = updated_lines(lines[..., 0, 0], positions, goals)  # [B, K, 3], [B, 6K + 1]
             goals = pursued_goals(positions, starts, goals, c.pursuit_lead)
             lines = held[..., None, None].expand_as(lines)
-        maps = observation_maps(
-            *(t.to(param.device, param.dtype) for t in (positions, velocities, goals)), c.scales, c.error_maps
-        )  # [B, 7K (+ 5K), G, G]
+        maps = observation_maps(positions, velocities, goals, c.scales, c.error_maps)  # [B, 7K (+ 5K), G, G]
         seen = MAPS_PER_SPHERE * c.num_spheres
         maps, errors = maps[:, :seen], maps[:, seen:]  # [B, 7K, G, G], [B, 5K or 0, G, G]
         masks = maps[:, ::MAPS_PER_SPHERE]  # [B, K, G, G]: each sphere's maps begin with its footprint mask
@@ -372,10 +369,8 @@ class RecurrentConvController(nn.Module):
         x = torch.relu(self.out_norm(x))
         outputs = torch.sigmoid(self.emitter_head(x)).squeeze(1)  # [B, G, G]
         if c.emitter_reach > 0:
-            positions = positions.to(param.device, param.dtype)
             gate = reach_gate(positions, c.scales, c.emitter_reach, c.emitter_reach_ramp)  # [B, G, G]
             if c.emitter_reach_lift > 0:
-                goals = goals.to(param.device, param.dtype)
                 lift = reach_lift(positions, goals, c.emitter_reach_lift, c.emitter_reach_lift_ramp)  # [B]
                 gate = gate + (1.0 - gate) * lift[:, None, None]
             outputs = outputs * gate
@@ -410,8 +405,7 @@ class RecurrentConvController(nn.Module):
     def _velocity_changes(self, last: torch.Tensor, velocities: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(changes [B, 3K], next [B, 3K + 1, G, G]): each sphere's velocity minus the last one held in `last`
         (maps of one value; 0 at the first step, when there is none), and the state holding the present one."""
-        param = self.stem.weight
-        now = velocities.to(param.device, param.dtype).flatten(1)  # [B, 3K]
+        now = velocities.flatten(1)  # [B, 3K]
         held = last[..., 0, 0]  # [B, 3K + 1]: the last velocities, then whether there are any
         changes = (now - held[:, :-1]) * held[:, -1:]
         b, g = last.shape[0], last.shape[-1]
@@ -422,7 +416,7 @@ class RecurrentConvController(nn.Module):
         """The error averages [B, 3Kn, G, G] (channel (tau, sphere, axis), each map one value) moved towards the
         present error goal - position (domain units), each at the rate 1 / tau; the present error counts at once."""
         param = self.stem.weight
-        error = (goals - positions).to(param.device, param.dtype).flatten(1)  # [B, 3K]
+        error = (goals - positions).flatten(1)  # [B, 3K]
         rates = self.average_rates.to(param.dtype)  # [n]
         b, g = averages.shape[0], averages.shape[-1]
         now = averages[..., 0, 0].view(b, len(rates), -1)  # [B, n, 3K]
