@@ -15,7 +15,9 @@ from app.recording import RecordingStore
 from app.world_runner import WorldRunner
 
 RESOLUTION = 32  # the policies are trained at 32^3; coarser grids have weaker jets (inlets narrower than a cell)
-STEPS = 300  # 10 s at the playground's 30 steps/s
+# 12 s at the playground's 30 steps/s: the shipped move, damped, comes in slower than it would undamped, for
+# straighter paths (README, the move policy)
+STEPS = 360
 TOLERANCE = 5.0  # the paper's "within 5 units"
 
 
