@@ -11,6 +11,7 @@ import torch
 from models import pretrained
 from models.controller import ControllerConfig, RecurrentConvController
 from models.ensemble import EnsemblePolicy
+from models.pursuit import SETTINGS as PURSUIT_SETTINGS
 from models.symmetry import SymmetrisedPolicy
 
 # Feature scales a fine-tune may change from its --init-from policy: the maps keep their meaning and shape,
@@ -31,12 +32,7 @@ WEIGHTLESS_FIELDS = (
     "emitter_reach_ramp",
     "emitter_reach_lift",
     "emitter_reach_lift_ramp",
-    "pursuit_lead",
-    "output_smoothing",
-    "goal_damping",
-    "goal_integral",
-    "goal_integral_radius",
-    "goal_integral_limit",
+    *PURSUIT_SETTINGS,
 )
 
 
