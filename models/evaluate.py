@@ -274,11 +274,15 @@ def main(
             f"'{task}' has {spec.eval.num_spheres}"
         )
     net = with_emitter_reach(net, emitter_reach, emitter_reach_ramp, emitter_reach_lift, emitter_reach_lift_ramp)
-    settings = dict(pursuit_lead=pursuit_lead, output_smoothing=output_smoothing, goal_damping=goal_damping)
-    settings |= dict(
-        goal_integral=goal_integral, goal_integral_radius=goal_integral_radius, goal_integral_limit=goal_integral_limit
+    net = with_pursuit(
+        net,
+        pursuit_lead=pursuit_lead,
+        output_smoothing=output_smoothing,
+        goal_damping=goal_damping,
+        goal_integral=goal_integral,
+        goal_integral_radius=goal_integral_radius,
+        goal_integral_limit=goal_integral_limit,
     )
-    net = with_pursuit(net, **settings)
     if symmetrise:
         if isinstance(net, SymmetrisedPolicy):
             raise ValueError(f"policy '{policy or spec.policy}' is averaged over its symmetries already")

@@ -1,6 +1,7 @@
 """Steering without weights: the goal a policy sees moved so that it keeps to the line and holds still.
 
-Four settings of the controller's config (SETTINGS), none with weights, so set without retraining:
+Four settings of the controller's config (SETTINGS; the integral's with its radius and limit), none with
+weights, so set without retraining:
 
 - Pursuit (ControllerConfig.pursuit_lead): the policy is shown, instead of its goal, a point `lead` units ahead of
   the sphere's projection on the straight line from where it stood when that goal was set, the goal itself once
