@@ -25,6 +25,13 @@ PAPER = {
     "two_objects": "both reach their side (qualitative)",
     "energy": "volume 0.32 -> 0.05, mean distance 3.32 -> 4.74",
 }
+# metrics.json's "pursuit" settings (models.evaluate), each named in the policy column when on
+PURSUIT_LABELS = (
+    ("lead", "pursuing the line to its goal {:g} units ahead"),
+    ("output_smoothing", "outputs smoothed at {:g}"),
+    ("goal_damping", "goal moved back by {:g} time units of velocity"),
+    ("goal_integral", "goal moved by {:g} x its integrated error"),
+)
 TARGET = {
     "keep": "100% within 5 for 600 steps",
     "keep_wind": "-",
@@ -133,14 +140,9 @@ def table(results_dir: pathlib.Path = RESULTS_DIR, steps: int = 600, long_steps:
             if lift and lift[0] > 0:
                 iterations += f", on while a sphere is over {lift[0] + lift[1] / 2:g} units from its goal"
         pursuit = result.get("pursuit") or {}  # absent from metrics written before it existed
-        if pursuit.get("lead", 0) > 0:
-            iterations = f"{iterations}; pursuing the line to its goal {pursuit['lead']:g} units ahead"
-        if pursuit.get("output_smoothing", 0) > 0:
-            iterations = f"{iterations}; outputs smoothed at {pursuit['output_smoothing']:g}"
-        if pursuit.get("goal_damping", 0) > 0:
-            iterations = f"{iterations}; goal moved back by {pursuit['goal_damping']:g} time units of velocity"
-        if pursuit.get("goal_integral", 0) > 0:
-            iterations = f"{iterations}; goal moved by {pursuit['goal_integral']:g} x its integrated error"
+        for key, label in PURSUIT_LABELS:
+            if pursuit.get(key, 0) > 0:
+                iterations = f"{iterations}; {label.format(pursuit[key])}"
         if result.get("symmetrised_over", 1) > 1:
             iterations = f"{iterations}; averaged over {result['symmetrised_over']} symmetries"
         cells = [describe(s) if s else "-" for s in (short, long)]
