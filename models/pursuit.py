@@ -17,15 +17,14 @@ weights, so set without retraining:
   sphere is near its goal, which steers out the lasting offset that the damping would leave (the policy's own,
   or an unseen wind's). It starts again from 0 when the goal moves.
 
-The shipped move is move_still1000d_errmaps pursuing 6 units ahead, smoothed at 0.5 and damped by 30 time units
-(path excess 15.7% -> 6.3%, with wind 24.5% -> 7.3%, on the evaluation's episodes; models/EXPERIMENTS.md,
-"Damping the goal"). The integral as well makes it far more precise, but then the energy policy misses its bar
-against it (move_pid):
+The shipped move is move_still1000d_errmaps pursuing 8 units ahead, smoothed at 0.5, damped by 45 time units and
+integrating at 0.003 (`move_pid`: path excess 15.7% -> 4.7%, with wind 24.5% -> 5.9%, on the evaluation's
+episodes; models/EXPERIMENTS.md, "Damping the goal" and "The gate widened"):
 
-    fluid-streams pursuit --policy move_still1000d_errmaps --pursuit-lead 6 --output-smoothing 0.5 \
-        --goal-damping 30 --export move_damped
-    fluid-streams eval --task move --policy move_still1000d_errmaps --pursuit-lead 8 --goal-damping 45 \
-        --goal-integral 0.003 --long-steps 0   # other settings, without saving
+    fluid-streams pursuit --policy move_still1000d_errmaps --pursuit-lead 8 --output-smoothing 0.5 \
+        --goal-damping 45 --goal-integral 0.003 --export move_pid
+    fluid-streams eval --task move --policy move_still1000d_errmaps --pursuit-lead 6 --output-smoothing 0.5 \
+        --goal-damping 30 --long-steps 0   # other settings (move_damped, shipped before), without saving
 """
 
 from __future__ import annotations
